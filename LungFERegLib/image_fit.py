@@ -6,17 +6,25 @@ displacements u (n, 3) of the EE mesh that minimise
 
     D(u) = 1/N sum_v [ J_v (I_EI(X_v + u(X_v)) + 1000) - (I_EE(X_v) + 1000) ]^2 / s^2     (image)
          + alpha / (E V) (u - u_c)' K (u - u_c)                                           (elasticity)
+         + gamma u' P u                                                                   (smoothness)
          + beta  sum_s A_s / A (n_s . (x_s - q_s))^2 / h^2                                 (surface)
 
 over the EE lung voxels X_v: the mass-preserving sum of squared differences (an expanded voxel holds
 the same tissue spread over J times the volume, so HU + 1000 scales by 1 / J), the elastic energy
 of the departure from the coarse FE solution u_c (the physics as regulariser, in units of strain^2),
-and the point-to-plane surface mismatch of the other fine steps. s is the intensity spread of the
-EE lung, V the lung volume, h the mesh size.
+the jumps of the displacement gradient across interior faces (mechanics.gradient_jump_matrix, a
+discrete H2 seminorm that is blind to affine motion), and the point-to-plane surface mismatch of the
+other fine steps. s is the intensity spread of the EE lung, V the lung volume, h the mesh size.
+
+Why the smoothness term: a 1 mm mesh has more nodes than the CT has voxels of information about
+them (62 k tets in 26 k lung voxels on the phantom), so the image term alone leaves element-scale
+noise in the gradient, which is all that J and the strain see. The elastic energy penalises that
+noise no more than it penalises the smooth strain the lung really undergoes, the jump penalty does
+(measured on four phantoms: RMS(J) 0.118 -> 0.042, r(eps_zz) 0.87 -> 0.99; fine_methods.md).
 
 Gauss–Newton on u: each iteration linearises I_EI at the current positions (image gradient in world
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
-(G'G + alpha K + beta S) du = -g with the hilum nodes fixed, by the same solvers as the mechanics.
+(G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the mechanics.
 Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm).
 """
 
@@ -111,10 +119,11 @@ def fine_image(
     ee_lung: np.ndarray,
     youngs_modulus_kpa: float,
     mesh_size_mm: float,
-    levels_mm: tuple[float, ...] = (2.0, 1.0, 0.5),
-    iterations_per_level: int = 4,
-    alpha: float = 1.0,
+    levels_mm: tuple[float, ...] = (1.5, 0.5),
+    iterations_per_level: int = 5,
+    alpha: float = 0.3,
     beta: float = 1.0,
+    smoothness: float = 30.0,
     boundary_margin_mm: float = 1.5,
     method: str = "auto",
     progress: Progress | None = None,
@@ -122,9 +131,11 @@ def fine_image(
     """Gauss–Newton image registration of the EE mesh regularised by its FE stiffness (see module
     docstring), with Huber-weighted intensity residuals and a backtracking line search on the total
     objective. ee_ct / ei_ct: HU images (k, j, i) on their own LPS grids; ee_lung: EE lung mask
-    (k, j, i) on ee_geometry choosing the voxels of the image term. alpha, beta: weights of the
-    elastic and surface terms relative to the image term (measured on the phantom: alpha 1 beats
-    0.3 and 3; see benchmarks/fine_methods.py). Voxels closer than boundary_margin_mm to
+    (k, j, i) on ee_geometry choosing the voxels of the image term. alpha, smoothness (gamma), beta:
+    weights of the elastic, gradient-jump and surface terms relative to the image term, chosen on
+    the seed-0 phantom (gamma 30 beat 0, 1, 3, 10, 100; alpha 0.3 beat 1, and 0.1 was only 0.002
+    better in RMS(J) while leaning less on the physics); the other phantoms are the held-out check
+    in benchmarks/fine_methods.py. Voxels closer than boundary_margin_mm to
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
     Returns the fitted u (n, 3) LPS mm."""
@@ -145,6 +156,7 @@ def fine_image(
     surface_weight = beta / mesh_size_mm**2
     tree = target.tree
     gradients = mechanics.element_gradient_operators(mesh)
+    jumps = smoothness * mechanics.gradient_jump_matrix(mesh) if smoothness > 0 else sp.csr_matrix((3 * n, 3 * n))
     u_c = coarse.displacement.ravel()
     u = coarse.displacement.copy()
     history = [coarse.rms_residual_mm]
@@ -171,7 +183,7 @@ def fine_image(
             x = u_now.ravel()
             surface = 0.5 * x @ (spring_matrix @ x) - spring_rhs @ x
             return (np.mean(_huber(residual, threshold)) / spread**2 + 0.5 * elastic_weight * d @ (stiffness @ d)
-                    + surface_weight * surface)
+                    + 0.5 * x @ (jumps @ x) + surface_weight * surface)
 
         solver = None
         for _ in range(iterations_per_level):
@@ -183,8 +195,8 @@ def fine_image(
             springs = surface_spring_system(u, surf, target, tree, n)
             spring_matrix, spring_rhs = springs
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
-            system = (g_matrix.T @ weighted + elastic_weight * stiffness + surface_weight * spring_matrix).tocsr()
-            rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c))
+            system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps + surface_weight * spring_matrix).tocsr()
+            rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
             if solver is None:  # one factorisation per level: later iterations reuse it (modified GN)
                 solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points)

@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from .io import InputError
-from .mesh import TetMesh, tet_components
+from .mesh import TetMesh, tet_components, tet_signed_volumes
 
 logger = logging.getLogger(__name__)
 
@@ -454,6 +454,48 @@ def displacement_gradient(mesh: TetMesh, u: np.ndarray, gradients: np.ndarray | 
     u = np.asarray(u, dtype=float).reshape(-1, 3)
     g = element_gradient_operators(mesh) if gradients is None else gradients
     return np.einsum("mia,mib->mab", u[mesh.tets], g)
+
+
+def interior_faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Faces shared by two tets: (f, 3) node indices and the two tets (f,), (f,) on either side."""
+    local = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
+    order = np.lexsort(faces.T[::-1])
+    sorted_faces = faces[order]
+    same = np.all(sorted_faces[1:] == sorted_faces[:-1], axis=1)
+    first = np.flatnonzero(same)
+    return sorted_faces[first], order[first] // 4, order[first + 1] // 4
+
+
+def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:
+    """The penalty P (3n, 3n) of the jumps of the displacement gradient across interior faces,
+
+        u' P u = sum_f A_f h_f |[grad u]_f|^2 / V,
+
+    with A_f the face area, h_f the distance between the two tet centroids and V the mesh volume:
+    a discrete H2 seminorm (continuous interior penalty) in units of strain^2, which is zero for
+    any affine u, about mean |grad u|^2 for element-scale noise and O(h^2 |D^2 u|^2) for smooth u.
+    For continuous P1 fields only the normal derivative jumps, so each face gives three rows,
+    (grad_a u - grad_b u) n_f, over the five nodes of its two tets."""
+    faces, left, right = interior_faces(mesh.tets)
+    p = mesh.points
+    normal = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
+    area = 0.5 * np.linalg.norm(normal, axis=1)
+    normal /= 2.0 * area[:, None]
+    centroid = p[mesh.tets].mean(axis=1)
+    distance = np.linalg.norm(centroid[left] - centroid[right], axis=1)
+    volume = float(tet_signed_volumes(p, mesh.tets).sum())
+    g = element_gradient_operators(mesh)
+    coef = np.concatenate([np.einsum("fid,fd->fi", g[left], normal),
+                           -np.einsum("fid,fd->fi", g[right], normal)], axis=1)  # (f, 8)
+    nodes = np.concatenate([mesh.tets[left], mesh.tets[right]], axis=1)  # (f, 8)
+    n_faces = len(faces)
+    rows = (3 * np.arange(n_faces)[:, None, None] + np.arange(3)[None, :, None]) * np.ones((1, 1, 8), int)
+    cols = 3 * nodes[:, None, :] + np.arange(3)[None, :, None]
+    data = np.broadcast_to(coef[:, None, :], rows.shape)
+    jump = sp.csr_matrix((data.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n_faces, 3 * mesh.n_nodes))
+    weight = np.repeat(area * distance / volume, 3)
+    return (jump.T @ jump.multiply(weight[:, None])).tocsr()
 
 
 # --------------------------------------------------------------------------------------------

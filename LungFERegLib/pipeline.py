@@ -186,7 +186,8 @@ def _fine_step(method, options, mesh, boundary, surf, target, coarse, coarse_loa
 
         lung_on_ct = _mask_on_grid(ee_mask, ee_geometry, reference_geometry)
         return fine_image(stiffness, mesh, boundary.fixed_nodes, surf, target, coarse, ee_ct, reference_geometry,
-                          ei_ct, ei_ct_geometry, lung_on_ct, E, size, method=options.solver, progress=progress)
+                          ei_ct, ei_ct_geometry, lung_on_ct, E, size,
+                          method=_fit_solver_method(options.solver, mesh, method), progress=progress)
     return coarse
 
 

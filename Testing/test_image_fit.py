@@ -1,0 +1,145 @@
+"""Tests of the image-informed fine step (LungFERegLib.image_fit, issue 8) and of the gradient-jump
+penalty it uses as its smoothness prior (mechanics.gradient_jump_matrix).
+
+The image test is a constant strain field with a known answer: an ellipsoidal "lung" with a smooth
+analytic texture, expanded by an anisotropic affine map about a fixed hilum point on its surface.
+The EI texture is the EE texture carried by the map with the mass-preserving density change
+(HU + 1000 divided by det A), so the true displacement, strain and J are known exactly and the
+step must recover them from the two images (the coarse fit alone cannot: its normal pressures do not
+produce this shear). Geometry is oblique with anisotropic voxels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from LungFERegLib import mechanics as M
+from LungFERegLib import pipeline
+from LungFERegLib.geometry import ImageGeometry
+from LungFERegLib.mesh import TetMesh
+from LungFERegLib.pipeline import RegistrationOptions
+from LungFERegLib.strain import strain_measures
+from test_mechanics import OBLIQUE, box_mesh, rotation, transformed
+
+
+# ----------------------------------------------------------------------------- gradient jumps
+
+def test_gradient_jumps_vanish_for_affine_fields_only():
+    mesh = transformed(box_mesh((4, 3, 5), (2.0, 1.5, 3.0), jitter=0.3), OBLIQUE, (1.0, -2.0, 0.5))
+    P = M.gradient_jump_matrix(mesh)
+    assert abs(P - P.T).max() < 1e-12
+    rng = np.random.default_rng(3)
+    affine = mesh.points @ rng.normal(size=(3, 3)).T + rng.normal(size=3)
+    noise = rng.normal(size=mesh.points.shape)
+    assert abs(affine.ravel() @ (P @ affine.ravel())) < 1e-10 * (noise.ravel() @ (P @ noise.ravel()))
+    assert noise.ravel() @ (P @ noise.ravel()) > 0
+
+
+def test_gradient_jump_penalty_of_a_smooth_field_falls_like_h_squared():
+    """For a quadratic field the jump across a face is D2u times the centroid distance, so the
+    penalty is O(h^2) and halving h divides it by about four; element-scale noise is not damped."""
+    def penalty(n: int) -> float:
+        mesh = transformed(box_mesh((n, n, n), (1.0, 1.0, 1.0)), rotation((1.0, 2.0, -0.5), 0.4))
+        x = mesh.points
+        u = np.stack([x[:, 0] ** 2, x[:, 0] * x[:, 1], 0.5 * x[:, 2] ** 2], axis=1)
+        return float(u.ravel() @ (M.gradient_jump_matrix(mesh) @ u.ravel()))
+
+    coarse, fine = penalty(4), penalty(8)
+    assert 3.0 < coarse / fine < 5.0, (coarse, fine)
+
+
+def test_interior_faces_pair_every_shared_face_once():
+    mesh = box_mesh((2, 2, 2))
+    faces, left, right = M.interior_faces(mesh.tets)
+    assert np.all(left != right)
+    # 4 faces per tet = 2 per interior face + 1 per boundary face (6 sides x 2 x 2 x 2 triangles)
+    assert 2 * len(faces) + 6 * 2 * 2 * 2 == 4 * mesh.n_tets
+    for side in (left, right):  # the face's three nodes belong to the tet on either side
+        assert np.all((mesh.tets[side][:, :, None] == faces[:, None, :]).any(axis=1))
+    assert len(np.unique(np.sort(faces, axis=1), axis=0)) == len(faces)
+
+
+# ----------------------------------------------------------------------------- the image step
+
+RADII = np.array([13.0, 11.0, 17.0])  # mm, ellipsoid semi-axes in its own frame
+AFFINE = np.array([[1.06, 0.03, 0.00],
+                   [0.00, 1.04, 0.05],
+                   [0.02, 0.00, 1.14]])  # x = c + A (X - c), det 1.26
+
+
+def _texture(points: np.ndarray, rng_seed: int = 5) -> np.ndarray:
+    """Lung-like HU at points (p, 3) LPS mm: -850 plus Gaussian 'vessels' of 1.5-2.5 mm."""
+    rng = np.random.default_rng(rng_seed)
+    centres = rng.uniform(-1.3, 1.3, (260, 3)) * RADII
+    widths = rng.uniform(1.5, 2.5, 260)
+    heights = rng.uniform(150.0, 350.0, 260)
+    hu = np.full(len(points), -850.0)
+    for start in range(0, len(points), 20000):  # chunks bound the (p, 260) temporaries
+        d2 = ((points[start:start + 20000, None, :] - centres[None]) ** 2).sum(axis=2)
+        hu[start:start + 20000] += (heights * np.exp(-0.5 * d2 / widths**2)).sum(axis=1)
+    return hu
+
+
+@pytest.fixture(scope="module")
+def affine_case():
+    direction = rotation((0.2, -0.4, 1.0), 0.5) @ np.diag([-1.0, 1.0, 1.0])
+    spacing = (0.9, 0.8, 1.1)
+    size = tuple(int(2 * 1.45 * r / s) for r, s in zip(RADII[[0, 1, 2]], spacing))
+    centre_index = (np.asarray(size) - 1) / 2.0
+    origin = -direction @ (np.asarray(spacing) * centre_index)
+    geometry = ImageGeometry(size, spacing, tuple(origin), direction)
+    x = geometry.voxel_centres_lps().reshape(-1, 3)
+    hilum = np.array([RADII[0], 0.0, 0.0])  # on the medial surface
+    inverse = np.linalg.inv(AFFINE)
+    X_of_x = hilum + (x - hilum) @ inverse.T
+    ee_mask = (((x / RADII) ** 2).sum(axis=1) <= 1.0).reshape(geometry.array_shape)
+    ei_mask = (((X_of_x / RADII) ** 2).sum(axis=1) <= 1.0).reshape(geometry.array_shape)
+    fixed = (np.linalg.norm(x - hilum, axis=1) <= 3.5).reshape(geometry.array_shape)
+    air = -1000.0
+    ee_ct = np.where(ee_mask, _texture(x).reshape(geometry.array_shape), 40.0)
+    ei_inside = (_texture(X_of_x) - air) / np.linalg.det(AFFINE) + air
+    ei_ct = np.where(ei_mask, ei_inside.reshape(geometry.array_shape), 40.0)
+    return geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct
+
+
+def _register(case, fine: str):
+    geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = case
+    return pipeline.register(ee_mask, geometry, ei_mask, geometry,
+                             RegistrationOptions(mesh_size_mm=2.0, fine=fine),
+                             fixed_mask=fixed, fixed_geometry=geometry,
+                             ee_ct=ee_ct if fine == "image" else None,
+                             ei_ct=ei_ct if fine == "image" else None)
+
+
+def _deep_lung(result, mask: np.ndarray, geometry: ImageGeometry, margin_mm: float = 3.0) -> np.ndarray:
+    from scipy import ndimage
+
+    depth = ndimage.distance_transform_edt(mask, sampling=geometry.spacing[::-1])
+    return result.grid_lung_mask & (depth > margin_mm)
+
+
+def test_image_step_recovers_a_constant_strain_field(affine_case):
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    truth = strain_measures(AFFINE - np.eye(3))
+    image = _register(affine_case, "image")
+    surface_only = _register(affine_case, "pressure-field")
+    deep = _deep_lung(image, ee_mask, geometry)
+    assert image.summary["mesh"]["inverted_elements"] == 0
+    errors = {}
+    for name, result in (("image", image), ("pressure-field", surface_only)):
+        J = result.grid_strain["J"][deep]
+        shear = result.grid_strain["yz"][deep]
+        errors[name] = (float(np.sqrt(np.mean((J - truth["J"]) ** 2))),
+                        float(np.sqrt(np.mean((shear - truth["yz"]) ** 2))))
+    rms_J, rms_yz = errors["image"]
+    assert rms_J < 0.03, errors
+    assert rms_yz < 0.02, errors
+    assert rms_J < 0.5 * errors["pressure-field"][0], errors  # the images, not the surface, carry this
+    # displacement: x = c + A (X - c) on the CT grid, inside the deep lung
+    x = geometry.voxel_centres_lps()[deep]
+    hilum = np.array([RADII[0], 0.0, 0.0])
+    expected = (x - hilum) @ (AFFINE - np.eye(3)).T
+    assert np.sqrt(np.mean(np.sum((image.grid_displacement[deep] - expected) ** 2, axis=1))) < 0.3
+    intensity_rms = image.summary["loads"]["fine_info"]["image_rms_HU"]
+    assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
