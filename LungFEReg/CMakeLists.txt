@@ -31,6 +31,7 @@ set(MODULE_LIBRARY_FILES
   mesh.py
   mesh_io.py
   meshing.py
+  ordering.py
   outputs.py
   phantom.py
   pipeline.py

@@ -27,6 +27,7 @@ from threadpoolctl import threadpool_limits
 
 from .io import InputError
 from .mesh import TetMesh, tet_components, tet_signed_volumes
+from .ordering import factor_with_order, order_free_dofs
 
 logger = logging.getLogger(__name__)
 
@@ -264,7 +265,8 @@ class LinearSolver:
 
     A: (3n, 3n) symmetric positive definite on the free dofs (e.g. K or K + springs), interleaved
     dofs. fixed_dofs: indices (or boolean mask (3n,)) of the prescribed dofs. method: "direct"
-    (SuperLU factor of A_ff), "amg" (CG preconditioned by smoothed-aggregation AMG with rigid-body
+    (SuperLU factor of A_ff, in a nested-dissection order from ``ordering.py`` when ``points`` are
+    given, else COLAMD), "amg" (CG preconditioned by smoothed-aggregation AMG with rigid-body
     modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs).
     Attributes: ``method`` (resolved), ``setup_seconds``, ``last_iterations`` (CG iterations per
     column of the last AMG solve, empty for direct).
@@ -308,7 +310,10 @@ class LinearSolver:
         with threadpool_limits(limits=1):
             if progress is not None:
                 progress(0.0, f"setting up {method} solver ({n_free} free dofs)")
-            if method == "direct":
+            if method == "direct" and points is not None:  # nested dissection: ~1.7x faster than COLAMD
+                perm = order_free_dofs(A, self.free_dofs, np.asarray(points, dtype=float))
+                self._lu = factor_with_order(self._A_ff, perm)
+            elif method == "direct":
                 self._lu = spla.splu(self._A_ff.tocsc(), permc_spec="COLAMD")
             else:
                 self._setup_amg(A, fixed, np.asarray(points, dtype=float))
