@@ -199,7 +199,8 @@ def fine_image(
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
             if solver is None:  # one factorisation per level: later iterations reuse it (modified GN)
-                solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points)
+                solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
+                                               single_precision=True)
             du = solver.solve(rhs).reshape(-1, 3)
             current = objective(u, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing

@@ -268,13 +268,17 @@ class LinearSolver:
     (SuperLU factor of A_ff, in a nested-dissection order from ``ordering.py`` when ``points`` are
     given, else COLAMD), "amg" (CG preconditioned by smoothed-aggregation AMG with rigid-body
     modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs).
+    single_precision (direct with points only): factor in float32, 1.6x faster, and refine every
+    solve in float64 until the relative residual is below 1e-10; worth it when a factor serves
+    few solves (the image step), not for hundreds of load cases.
     Attributes: ``method`` (resolved), ``setup_seconds``, ``last_iterations`` (CG iterations per
-    column of the last AMG solve, empty for direct).
+    column of the last AMG solve, empty for direct; refinement steps of a single-precision solve).
     """
 
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                  points: np.ndarray | None = None, rtol: float = 1e-8, maxiter: int = 500,
-                 direct_max_dofs: int = DIRECT_MAX_DOFS, progress: Progress = None) -> None:
+                 direct_max_dofs: int = DIRECT_MAX_DOFS, progress: Progress = None,
+                 single_precision: bool = False) -> None:
         A = sp.csr_matrix(A)
         n_dofs = A.shape[0]
         if A.shape != (n_dofs, n_dofs) or n_dofs % 3:
@@ -301,6 +305,7 @@ class LinearSolver:
         if method == "amg" and points is None:
             raise InputError("the AMG solver needs the node coordinates (points=...) for its rigid-body modes")
         self.method = method
+        self.single_precision = bool(single_precision) and method == "direct" and points is not None
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
@@ -312,7 +317,8 @@ class LinearSolver:
                 progress(0.0, f"setting up {method} solver ({n_free} free dofs)")
             if method == "direct" and points is not None:  # nested dissection: ~1.7x faster than COLAMD
                 perm = order_free_dofs(A, self.free_dofs, np.asarray(points, dtype=float))
-                self._lu = factor_with_order(self._A_ff, perm)
+                self._lu = factor_with_order(self._A_ff.astype(np.float32) if single_precision else self._A_ff,
+                                             perm)
             elif method == "direct":
                 self._lu = spla.splu(self._A_ff.tocsc(), permc_spec="COLAMD")
             else:
@@ -380,9 +386,16 @@ class LinearSolver:
 
     def _solve_direct(self, b: np.ndarray) -> np.ndarray:
         x = self._lu.solve(b)
-        residual = np.linalg.norm(self._A_ff @ x - b, axis=0)
         scale = np.maximum(np.linalg.norm(b, axis=0), 1e-300)
-        worst = float(np.max(residual / scale)) if b.size else 0.0
+        residual = b - self._A_ff @ x
+        self.last_iterations = []
+        while self.single_precision and len(self.last_iterations) < 6 and b.size and np.all(np.isfinite(x)):
+            if np.max(np.linalg.norm(residual, axis=0) / scale) <= 1e-10:
+                break
+            x = x + self._lu.solve(residual)  # iterative refinement in float64
+            residual = b - self._A_ff @ x
+            self.last_iterations.append(1)
+        worst = float(np.max(np.linalg.norm(residual, axis=0) / scale)) if b.size else 0.0
         if not np.all(np.isfinite(x)) or worst > 1e-6:
             raise RuntimeError(f"direct solve failed (relative residual {worst:.2e}): the system is singular "
                                "or ill-conditioned; check that every mesh component is anchored "

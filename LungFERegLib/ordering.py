@@ -271,9 +271,10 @@ class OrderedFactor:
         return int(self._lu.L.nnz + self._lu.U.nnz)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
+        """x (f,) or (f, k), float64, with A x = b in the factor's precision (A's dtype)."""
         b = np.asarray(b, dtype=float)
         x = np.empty_like(b)
-        x[self.perm] = self._lu.solve(b[self.perm])
+        x[self.perm] = self._lu.solve(b[self.perm].astype(self._lu.L.dtype))
         return x
 
 

@@ -323,6 +323,22 @@ def test_direct_and_amg_agree_and_multi_rhs(mid_problem):
     assert np.linalg.norm(residual) < 1e-9 * np.linalg.norm(loads[free])
 
 
+def test_ordered_and_single_precision_factors_match_colamd(mid_problem):
+    """The nested-dissection factor (points given) and its float32 variant with float64
+    refinement solve the same system as SuperLU's own COLAMD order."""
+    mesh, K, fixed_nodes, loads = mid_problem
+    fixed = M.node_dofs(fixed_nodes)
+    reference = M.make_solver(K, fixed, method="direct").solve(loads)
+    ordered = M.make_solver(K, fixed, method="direct", points=mesh.points)
+    single = M.make_solver(K, fixed, method="direct", points=mesh.points, single_precision=True)
+    assert single.single_precision and not ordered.single_precision
+    scale = np.linalg.norm(reference)
+    assert np.linalg.norm(ordered.solve(loads) - reference) < 1e-10 * scale
+    u_single = single.solve(loads)
+    assert 0 < len(single.last_iterations) <= 6  # float32 alone is not accurate enough: refined
+    assert np.linalg.norm(u_single - reference) < 1e-8 * scale
+
+
 def test_amg_with_partly_fixed_nodes_matches_direct():
     mesh = box_mesh((6, 5, 8), (2.0, 2.0, 3.0), jitter=0.2)
     p = mesh.points

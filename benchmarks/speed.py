@@ -8,6 +8,11 @@ the solver used and the peak memory; NiftyReg ``reg_f3d`` with default settings 
 pair (ref = EE CT, flo = EI CT) when its binaries exist. The phantom is made once with a fine
 voxel spacing (default 0.4 mm) so that a 1 M-tet mesh is not finer than its voxels.
 
+The phantom is rat-sized (about 100 x 73 x 140 voxels), so reg_f3d finishes it in seconds. The
+"same case" for a 200 k-tet human lung is a human-sized image: ``--real EE,EI`` (default the DIR-Lab
+COPD 1 masks of ../shared/data, 192 x 192 x 208 voxels) also times ``lungfereg run`` at
+``--real-tets`` (automatic regions, masks only) against reg_f3d defaults on the same two masks.
+
 Usage: ``.venv/bin/python benchmarks/speed.py [--sizes 50000,200000,1000000] [--out DIR]
 [--fine none,pressure-field] [--max-pressure-field-tets 300000] [--reuse]``.
 Writes benchmarks/results/speed.md, speed.json and speed.png.
@@ -50,14 +55,18 @@ def worker(args: argparse.Namespace) -> int:
     from LungFERegLib.io import read_mask
     from LungFERegLib.pipeline import RegistrationOptions
 
-    ph = args.phantom
-    mask, geometry = read_mask(ph / "ee_mask.nii.gz")
+    if args.ee is not None:  # a real case: masks only, automatic regions
+        ee, ei, ct, fixed = args.ee, args.ei, None, None
+    else:
+        ph = args.phantom
+        ee, ei, ct, fixed = (ph / "ee_mask.nii.gz", ph / "ei_mask.nii.gz", ph / "ee_ct.nii.gz",
+                             ph / "fixed_mask.nii.gz")
+    mask, geometry = read_mask(ee)
     clean, _ = masks.clean_lung_mask(mask, geometry)
     size = meshing.default_mesh_size(clean, geometry, target_tets=args.tets)
     options = RegistrationOptions(mesh_size_mm=size, fine=args.fine).validated()
     t0 = time.perf_counter()
-    result = cli.run_case(ph / "ee_mask.nii.gz", ph / "ei_mask.nii.gz", args.run_out, options,
-                          ct=ph / "ee_ct.nii.gz", fixed=ph / "fixed_mask.nii.gz", overwrite=True)
+    result = cli.run_case(ee, ei, args.run_out, options, ct=ct, fixed=fixed, overwrite=True)
     wall = time.perf_counter() - t0
     timings = dict(result.summary["timings_s"])
     timings["outputs"] = round(wall - timings["total"], 3)
@@ -89,12 +98,15 @@ def make_phantom(folder: Path, spacing: float, reuse: bool) -> tuple[float, dict
     return float(mask.sum() * voxel_mm3), {"size": list(geometry.size), "spacing_mm": list(geometry.spacing)}
 
 
-def run_worker(phantom_dir: Path, out: Path, tets: int, fine: str, timeout: float, reuse: bool) -> dict:
-    """One run in a fresh subprocess (cached as out/run_<tets>_<fine>.json); an error dict on failure."""
-    result = out / f"run_{tets}_{fine}.json"
-    command = [sys.executable, str(Path(__file__).resolve()), "--worker", "--phantom", str(phantom_dir),
-               "--tets", str(tets), "--fine", fine, "--run-out", str(out / f"run_{tets}_{fine}"),
-               "--result", str(result)]
+def run_worker(phantom_dir: Path, out: Path, tets: int, fine: str, timeout: float, reuse: bool,
+               real: tuple[Path, Path] | None = None) -> dict:
+    """One run in a fresh subprocess (cached as out/run_<tets>_<fine>.json, real_<...> for a real
+    case given as (EE mask, EI mask)); an error dict on failure."""
+    tag = f"real_{tets}_{fine}" if real else f"run_{tets}_{fine}"
+    result = out / f"{tag}.json"
+    source = ["--ee", str(real[0]), "--ei", str(real[1])] if real else ["--phantom", str(phantom_dir)]
+    command = [sys.executable, str(Path(__file__).resolve()), "--worker", *source,
+               "--tets", str(tets), "--fine", fine, "--run-out", str(out / tag), "--result", str(result)]
     shown = " ".join(map(shlex.quote, command))
     if reuse and result.exists():
         COMMANDS.append(shown + "   # reused")
@@ -116,7 +128,9 @@ def run_worker(phantom_dir: Path, out: Path, tets: int, fine: str, timeout: floa
     return record
 
 
-def niftyreg_default_time(phantom_dir: Path, out: Path, threads: int, reuse: bool) -> dict | None:
+def niftyreg_default_time(reference: Path, floating: Path, out: Path, name: str, threads: int,
+                          reuse: bool) -> dict | None:
+    """reg_f3d with default settings, -ref reference -flo floating; cached as out/<name>.json."""
     try:
         from niftyreg_benchmark import find_niftyreg
     except ImportError as exc:
@@ -126,10 +140,10 @@ def niftyreg_default_time(phantom_dir: Path, out: Path, threads: int, reuse: boo
     if bindir is None:
         log("NiftyReg binaries not found: reg_f3d timing skipped")
         return None
-    record = out / "niftyreg_default.json"
-    command = [str(bindir / "reg_f3d"), "-ref", str(phantom_dir / "ee_ct.nii.gz"), "-flo",
-               str(phantom_dir / "ei_ct.nii.gz"), "-cpp", str(out / "nr_cpp.nii.gz"), "-res",
-               str(out / "nr_res.nii.gz"), "-omp", str(threads)]
+    record = out / f"{name}.json"
+    command = [str(bindir / "reg_f3d"), "-ref", str(reference), "-flo", str(floating),
+               "-cpp", str(out / f"{name}_cpp.nii.gz"), "-res", str(out / f"{name}_res.nii.gz"),
+               "-omp", str(threads)]
     shown = " ".join(map(shlex.quote, command))
     if reuse and record.exists():
         COMMANDS.append(shown + "   # reused")
@@ -179,6 +193,19 @@ def plot(path: Path, rows: list[dict], niftyreg: dict | None) -> None:
     plt.close(fig)
 
 
+TABLE_HEADER = ("| target | fine | tets | nodes | h (mm) | solver | " + " | ".join(STAGES)
+                + " | total (s) | peak RSS (GB) | HD % |", "|" + "---|" * (len(STAGES) + 9))
+
+
+def _row(r: dict) -> str:
+    if "error" in r:
+        return f"| {r['target_tets']} | {r['fine']} | {r['error']} |" + " |" * (len(STAGES) + 6)
+    t = r["timings_s"]
+    return (f"| {r['target_tets']} | {r['fine']} | {r['tets']} | {r['nodes']} | {r['mesh_size_mm']:.3f} | "
+            f"{r['solver']} | " + " | ".join(f"{t.get(s, 0.0):.1f}" for s in STAGES)
+            + f" | {r['wall_s']:.1f} | {r['peak_rss_gb']:.2f} | {r['hausdorff_percent']:.2f} |")
+
+
 def write_report(path: Path, rows: list[dict], niftyreg: dict | None, info: dict) -> None:
     m = info["machine"]
     L = ["# Speed and memory versus mesh size (synthetic phantom)", "",
@@ -190,16 +217,8 @@ def write_report(path: Path, rows: list[dict], niftyreg: dict | None, info: dict
          f"volume {info['ee_volume_mm3'] / 1000:.2f} cm³; `lungfereg run` with `--ct ee_ct --fixed fixed_mask` and "
          "`--mesh-size` from `meshing.default_mesh_size(target_tets=N)`. One subprocess per run; peak memory = "
          "maxrss of that process. `outputs` = writing the output folder (NIfTI volumes, VTU/VTP, report.png).", "",
-         "| target | fine | tets | nodes | h (mm) | solver | " + " | ".join(STAGES) + " | total (s) | peak RSS (GB) | HD % |",
-         "|" + "---|" * (len(STAGES) + 9)]
-    for r in rows:
-        if "error" in r:
-            L.append(f"| {r['target_tets']} | {r['fine']} | {r['error']} |" + " |" * (len(STAGES) + 6))
-            continue
-        t = r["timings_s"]
-        L.append(f"| {r['target_tets']} | {r['fine']} | {r['tets']} | {r['nodes']} | {r['mesh_size_mm']:.3f} | "
-                 f"{r['solver']} | " + " | ".join(f"{t.get(s, 0.0):.1f}" for s in STAGES)
-                 + f" | {r['wall_s']:.1f} | {r['peak_rss_gb']:.2f} | {r['hausdorff_percent']:.2f} |")
+         *TABLE_HEADER]
+    L += [_row(r) for r in rows]
     L.append("")
     if niftyreg:
         if "time_s" in niftyreg:
@@ -213,6 +232,17 @@ def write_report(path: Path, rows: list[dict], niftyreg: dict | None, info: dict
                  f"{info['niftyreg_tuned_06mm_s']:.1f} s" if info.get("niftyreg_tuned_06mm_s") else "") + ". With "
                  "default settings (NMI) reg_f3d barely moves on this phantom (DESIGN §7; r(ε_zz) = -0.12 in "
                  "niftyreg.md), so its default time is the time of an unsuccessful registration.")
+    real = info.get("real")
+    if real:
+        L += ["", "## A human-sized case: DIR-Lab COPD masks", "",
+              f"EE `{real['ee']}`, EI `{real['ei']}`, grid {real['size']} of {real['spacing_mm']} mm; `lungfereg run` "
+              "masks only (automatic regions and hilum), and reg_f3d with default settings on the same two "
+              "masks (-ref EE -flo EI): the same case with the same information.", "",
+              *TABLE_HEADER, *[_row(r) for r in real["rows"]], ""]
+        nr_real = real.get("niftyreg")
+        if nr_real:
+            L.append(f"NiftyReg reg_f3d defaults on the same masks (-omp {nr_real.get('threads', '?')}): "
+                     + (f"{nr_real['time_s']:.1f} s." if "time_s" in nr_real else nr_real.get("error", "")))
     L += ["", "## Targets (issue 7)", ""]
     for statement in info["targets"]:
         L.append(f"- {statement}")
@@ -223,15 +253,17 @@ def write_report(path: Path, rows: list[dict], niftyreg: dict | None, info: dict
     path.write_text("\n".join(L))
 
 
-def targets(rows: list[dict], niftyreg: dict | None) -> list[str]:
+def targets(rows: list[dict], niftyreg: dict | None, where: str = "phantom") -> list[str]:
     out = []
     nr = niftyreg.get("time_s") if niftyreg else None
     for fine in ("none", "pressure-field"):
         near = [r for r in rows if r["fine"] == fine and "error" not in r and 150_000 <= r["tets"] <= 260_000]
         for r in near:
             if nr:
-                out.append(f"full pipeline at {r['tets']} tets (--fine {fine}) {r['wall_s']:.0f} s vs reg_f3d "
-                           f"defaults {nr:.0f} s: {'reached' if r['wall_s'] < nr else 'NOT reached'}")
+                out.append(f"{where}: full pipeline at {r['tets']} tets (--fine {fine}) {r['wall_s']:.0f} s vs "
+                           f"reg_f3d defaults {nr:.0f} s: {'reached' if r['wall_s'] < nr else 'NOT reached'}")
+    if where != "phantom":
+        return out
     big = [r for r in rows if "error" not in r and r["tets"] >= 700_000]
     for r in big:
         out.append(f"peak memory at {r['tets']} tets (--fine {r['fine']}) {r['peak_rss_gb']:.2f} GB < 8 GB: "
@@ -254,9 +286,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-niftyreg", action="store_true")
     parser.add_argument("--reuse", action="store_true", help="reuse runs cached in --out")
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results")
+    copd = REPO.parent / "shared" / "data" / "copd"
+    parser.add_argument("--real", default=f"{copd / 'case_01_exp_mask.nii.gz'},{copd / 'case_01_insp_mask.nii.gz'}",
+                        help="EE,EI masks of a human-sized case (default DIR-Lab COPD 1); 'none' to skip")
+    parser.add_argument("--real-tets", default="200000", help="comma-separated target tets for the real case")
+    parser.add_argument("--real-fine", default="none,pressure-field", help="fine methods for the real case")
     # worker mode (internal)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--phantom", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--ee", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--ei", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--tets", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--run-out", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
@@ -290,14 +329,38 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(r)
             log(f"{tets} / {fine}: " + (r["error"] if "error" in r else
                 f"{r['tets']} tets, {r['wall_s']:.1f} s, {r['peak_rss_gb']:.2f} GB, solver {r['solver']}"))
-    niftyreg = None if args.no_niftyreg else niftyreg_default_time(phantom_dir, args.out, args.threads, args.reuse)
+    niftyreg = None if args.no_niftyreg else niftyreg_default_time(
+        phantom_dir / "ee_ct.nii.gz", phantom_dir / "ei_ct.nii.gz", args.out, "niftyreg_default", args.threads,
+        args.reuse)
+    real_targets = []
+    if args.real.lower() != "none":
+        ee, ei = (Path(p) for p in args.real.split(","))
+        if ee.exists() and ei.exists():
+            from LungFERegLib.io import read_mask
+
+            _, geometry = read_mask(ee)
+            real = {"ee": str(ee), "ei": str(ei), "size": list(geometry.size),
+                    "spacing_mm": [round(s, 3) for s in geometry.spacing], "rows": []}
+            for tets in (int(t) for t in args.real_tets.split(",") if t.strip()):
+                for fine in (f.strip() for f in args.real_fine.split(",") if f.strip()):
+                    r = run_worker(phantom_dir, args.out, tets, fine, args.timeout, args.reuse, real=(ee, ei))
+                    real["rows"].append(r)
+                    log(f"real {tets} / {fine}: " + (r["error"] if "error" in r else f"{r['tets']} tets, "
+                        f"{r['wall_s']:.1f} s, {r['peak_rss_gb']:.2f} GB, solver {r['solver']}"))
+            if not args.no_niftyreg:
+                real["niftyreg"] = niftyreg_default_time(ee, ei, args.out, "niftyreg_default_real", args.threads,
+                                                         args.reuse)
+            info["real"] = real
+            real_targets = targets(real["rows"], real.get("niftyreg"), where=f"{ee.name}")
+        else:
+            info["notes"].append(f"real case {ee} / {ei} not found: skipped")
     stored = REPO / "benchmarks" / "results" / "niftyreg.json"
     if stored.exists():
         t = json.loads(stored.read_text()).get("rows", {}).get("reg_f3d (defaults)", {}).get("time_s")
         info["niftyreg_06mm_s"] = t
         info["niftyreg_tuned_06mm_s"] = json.loads(stored.read_text()).get("rows", {}).get(
             "reg_f3d -sx 3 -ln 4 -be 0.001 --ssd", {}).get("time_s")
-    info["targets"] = targets(rows, niftyreg)
+    info["targets"] = targets(rows, niftyreg) + real_targets
     args.results.mkdir(parents=True, exist_ok=True)
     plot(args.results / "speed.png", rows, niftyreg)
     write_report(args.results / "speed.md", rows, niftyreg, info)
