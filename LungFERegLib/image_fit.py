@@ -20,11 +20,12 @@ Why the smoothness term: a 1 mm mesh has more nodes than the CT has voxels of in
 them (62 k tets in 26 k lung voxels on the phantom), so the image term alone leaves element-scale
 noise in the gradient, which is all that J and the strain see. The elastic energy penalises that
 noise no more than it penalises the smooth strain the lung really undergoes, the jump penalty does
-(measured on four phantoms: RMS(J) 0.118 -> 0.042, r(eps_zz) 0.87 -> 0.99; fine_methods.md).
+(measured on five phantoms: RMS(J) 0.118 -> 0.042, r(eps_zz) 0.87 -> 0.99; fine_methods.md).
 
 Gauss–Newton on u: each iteration linearises I_EI at the current positions (image gradient in world
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
-(G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the mechanics.
+(G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the
+mechanics (a float32 factor per smoothing level, refined in float64).
 Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm).
 """
 
@@ -195,7 +196,8 @@ def fine_image(
             springs = surface_spring_system(u, surf, target, tree, n)
             spring_matrix, spring_rhs = springs
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
-            system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps + surface_weight * spring_matrix).tocsr()
+            system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
+                      + surface_weight * spring_matrix).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
             if solver is None:  # one factorisation per level: later iterations reuse it (modified GN)
