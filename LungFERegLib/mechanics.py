@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from .io import InputError
-from .mesh import TetMesh, tet_components, tet_signed_volumes
+from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
 from .ordering import factor_with_order, order_free_dofs
 
 logger = logging.getLogger(__name__)
@@ -472,17 +472,6 @@ def displacement_gradient(mesh: TetMesh, u: np.ndarray, gradients: np.ndarray | 
     u = np.asarray(u, dtype=float).reshape(-1, 3)
     g = element_gradient_operators(mesh) if gradients is None else gradients
     return np.einsum("mia,mib->mab", u[mesh.tets], g)
-
-
-def interior_faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Faces shared by two tets: (f, 3) node indices and the two tets (f,), (f,) on either side."""
-    local = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
-    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
-    order = np.lexsort(faces.T[::-1])
-    sorted_faces = faces[order]
-    same = np.all(sorted_faces[1:] == sorted_faces[:-1], axis=1)
-    first = np.flatnonzero(same)
-    return sorted_faces[first], order[first] // 4, order[first + 1] // 4
 
 
 def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:

@@ -61,16 +61,20 @@ def node_components(n_nodes: int, tets: np.ndarray) -> tuple[int, np.ndarray]:
     return connected_components(graph, directed=False)
 
 
+def interior_faces(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Faces shared by two tets of tets (m, 4): sorted node indices (f, 3) and the tets on either
+    side, (f,) and (f,)."""
+    faces = np.sort(tets[:, TET_FACES].reshape(-1, 3), axis=1)
+    order = np.lexsort(faces.T[::-1])
+    sorted_faces = faces[order]
+    first = np.flatnonzero(np.all(sorted_faces[1:] == sorted_faces[:-1], axis=1))
+    return sorted_faces[first], order[first] // 4, order[first + 1] // 4
+
+
 def tet_components(tets: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of tets joined through shared faces (two lungs touching at a node or an
     edge are two bodies). Returns (count, label per tet (m,))."""
-    faces = np.sort(tets[:, TET_FACES].reshape(-1, 3), axis=1)
-    _, inverse = np.unique(faces, axis=0, return_inverse=True)
-    owner = np.repeat(np.arange(tets.shape[0]), 4)
-    order = np.argsort(inverse.ravel(), kind="stable")
-    key = inverse.ravel()[order]
-    shared = np.flatnonzero(key[1:] == key[:-1])  # consecutive equal face ids: the two owners
-    a, b = owner[order][shared], owner[order][shared + 1]
+    _, a, b = interior_faces(tets)
     m = tets.shape[0]
     graph = sp.coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(m, m))
     return connected_components(graph, directed=False)

@@ -17,7 +17,7 @@ import pytest
 from LungFERegLib import mechanics as M
 from LungFERegLib import pipeline
 from LungFERegLib.geometry import ImageGeometry
-from LungFERegLib.mesh import TetMesh
+from LungFERegLib.mesh import interior_faces
 from LungFERegLib.pipeline import RegistrationOptions
 from LungFERegLib.strain import strain_measures
 from test_mechanics import OBLIQUE, box_mesh, rotation, transformed
@@ -51,7 +51,7 @@ def test_gradient_jump_penalty_of_a_smooth_field_falls_like_h_squared():
 
 def test_interior_faces_pair_every_shared_face_once():
     mesh = box_mesh((2, 2, 2))
-    faces, left, right = M.interior_faces(mesh.tets)
+    faces, left, right = interior_faces(mesh.tets)
     assert np.all(left != right)
     # 4 faces per tet = 2 per interior face + 1 per boundary face (6 sides x 2 x 2 x 2 triangles)
     assert 2 * len(faces) + 6 * 2 * 2 * 2 == 4 * mesh.n_tets
