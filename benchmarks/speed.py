@@ -98,6 +98,18 @@ def make_phantom(folder: Path, spacing: float, reuse: bool) -> tuple[float, dict
     return float(mask.sum() * voxel_mm3), {"size": list(geometry.size), "spacing_mm": list(geometry.spacing)}
 
 
+def _announce(command: list[str], cache: Path, reuse: bool) -> tuple[str, dict | None]:
+    """Record a command for the report; with reuse and an existing cache file, return its content
+    instead of running it again (the command is then marked '# reused')."""
+    shown = " ".join(map(shlex.quote, command))
+    if reuse and cache.exists():
+        COMMANDS.append(shown + "   # reused")
+        return shown, json.loads(cache.read_text())
+    COMMANDS.append(shown)
+    log(f"$ {shown}")
+    return shown, None
+
+
 def run_worker(phantom_dir: Path, out: Path, tets: int, fine: str, timeout: float, reuse: bool,
                real: tuple[Path, Path] | None = None) -> dict:
     """One run in a fresh subprocess (cached as out/run_<tets>_<fine>.json, real_<...> for a real
@@ -107,12 +119,9 @@ def run_worker(phantom_dir: Path, out: Path, tets: int, fine: str, timeout: floa
     source = ["--ee", str(real[0]), "--ei", str(real[1])] if real else ["--phantom", str(phantom_dir)]
     command = [sys.executable, str(Path(__file__).resolve()), "--worker", *source,
                "--tets", str(tets), "--fine", fine, "--run-out", str(out / tag), "--result", str(result)]
-    shown = " ".join(map(shlex.quote, command))
-    if reuse and result.exists():
-        COMMANDS.append(shown + "   # reused")
-        return json.loads(result.read_text())
-    COMMANDS.append(shown)
-    log(f"$ {shown}")
+    _, cached = _announce(command, result, reuse)
+    if cached is not None:
+        return cached
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout,
@@ -144,12 +153,9 @@ def niftyreg_default_time(reference: Path, floating: Path, out: Path, name: str,
     command = [str(bindir / "reg_f3d"), "-ref", str(reference), "-flo", str(floating),
                "-cpp", str(out / f"{name}_cpp.nii.gz"), "-res", str(out / f"{name}_res.nii.gz"),
                "-omp", str(threads)]
-    shown = " ".join(map(shlex.quote, command))
-    if reuse and record.exists():
-        COMMANDS.append(shown + "   # reused")
-        return json.loads(record.read_text())
-    COMMANDS.append(shown)
-    log(f"$ {shown}")
+    shown, cached = _announce(command, record, reuse)
+    if cached is not None:
+        return cached
     t0 = time.perf_counter()
     proc = subprocess.run(command, capture_output=True, text=True)
     if proc.returncode != 0:
