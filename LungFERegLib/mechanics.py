@@ -317,7 +317,7 @@ class LinearSolver:
                 progress(0.0, f"setting up {method} solver ({n_free} free dofs)")
             if method == "direct" and points is not None:  # nested dissection: ~1.7x faster than COLAMD
                 perm = order_free_dofs(A, self.free_dofs, np.asarray(points, dtype=float))
-                self._lu = factor_with_order(self._A_ff.astype(np.float32) if single_precision else self._A_ff,
+                self._lu = factor_with_order(self._A_ff.astype(np.float32) if self.single_precision else self._A_ff,
                                              perm)
             elif method == "direct":
                 self._lu = spla.splu(self._A_ff.tocsc(), permc_spec="COLAMD")
