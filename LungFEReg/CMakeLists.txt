@@ -33,6 +33,7 @@ set(MODULE_LIBRARY_FILES
   meshing.py
   ordering.py
   outputs.py
+  pardiso.py
   phantom.py
   pipeline.py
   regions.py

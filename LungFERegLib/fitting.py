@@ -38,9 +38,8 @@ from scipy.optimize import lsq_linear
 from scipy.spatial import cKDTree
 
 from . import mechanics
-from .mesh import TetMesh, facet_normals, node_components
+from .mesh import TetMesh, facet_normals, node_components, tet_signed_volumes
 from .regions import DIAPHRAGM, MEDIASTINAL, REGION_NAMES, RIB_CAGE, BoundaryRegions, surface_smoothing_weights
-from .strain import jacobian
 from .surfaces import vertex_normals
 
 log = logging.getLogger(__name__)
@@ -336,8 +335,10 @@ def fit_loads(solver, mesh: TetMesh, patterns: list[LoadPattern], surf: SurfaceN
 # --------------------------------------------------------------------------- fine steps
 
 def inverted_elements(mesh: TetMesh, displacement: np.ndarray) -> int:
-    """Number of tets with det F <= 0 after displacement (n, 3)."""
-    return int(np.sum(jacobian(mechanics.displacement_gradient(mesh, displacement)) <= 0))
+    """Number of tets with det F <= 0 after displacement (n, 3) mm: det F is the ratio of the
+    deformed to the reference signed volume, so no gradient is needed."""
+    deformed = tet_signed_volumes(mesh.points + np.asarray(displacement, dtype=float).reshape(-1, 3), mesh.tets)
+    return int(np.sum(deformed * np.sign(tet_signed_volumes(mesh.points, mesh.tets)) <= 0))
 
 
 def fine_pressure_field(solver, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNodes,

@@ -27,6 +27,7 @@ from threadpoolctl import threadpool_limits
 
 from .io import InputError
 from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
+from . import pardiso
 from .ordering import factor_with_order, order_free_dofs
 
 logger = logging.getLogger(__name__)
@@ -38,6 +39,11 @@ Progress = Callable[[float, str], None] | None
 #: 0.3 s, 9.5 k in 2 s, 26 k in 7-35 s (then 0.01-0.06 s per solve); AMG-CG takes 0.2-0.6 s setup
 #: and 0.1-0.3 s per load case there, so the factor only pays off below ~10 k dofs.
 DIRECT_MAX_DOFS = 10_000
+
+#: The same switch when the factor is PARDISO's Cholesky (``pardiso.py``): on a 1 mm box
+#: (benchmarks/results/solver.md) it factors 104 k free dofs in 3.6 s, about AMG-CG's setup plus
+#: one solve (3.8 s), and 517 k in 75 s at 9.3 GB peak, where AMG-CG takes 23 s and 2.7 GB.
+PARDISO_DIRECT_MAX_DOFS = 150_000
 
 #: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets.
 ASSEMBLY_CHUNK = 250_000
@@ -260,25 +266,41 @@ def check_anchored(mesh: TetMesh, fixed_nodes: np.ndarray) -> None:
 # Linear solvers
 # --------------------------------------------------------------------------------------------
 
+def _direct_backend(requested: str, have_points: bool) -> str:
+    """The factor a direct LinearSolver uses: "pardiso", "superlu-nd" or "superlu-colamd"."""
+    if requested not in ("auto", "pardiso", "superlu"):
+        raise InputError(f"unknown direct backend {requested!r}; use 'auto', 'pardiso' or 'superlu'")
+    if requested == "pardiso" and not pardiso.available():
+        raise InputError("the PARDISO backend needs pypardiso (pip install pypardiso; x86_64 only) and "
+                         f"{pardiso.BACKEND_VARIABLE} not set to superlu")
+    if requested != "superlu" and pardiso.available():
+        return "pardiso"
+    return "superlu-nd" if have_points else "superlu-colamd"
+
+
 class LinearSolver:
     """Solver for A u = rhs with Dirichlet dofs, built once and reused for many load cases.
 
     A: (3n, 3n) symmetric positive definite on the free dofs (e.g. K or K + springs), interleaved
     dofs. fixed_dofs: indices (or boolean mask (3n,)) of the prescribed dofs. method: "direct"
-    (SuperLU factor of A_ff, in a nested-dissection order from ``ordering.py`` when ``points`` are
-    given, else COLAMD), "amg" (CG preconditioned by smoothed-aggregation AMG with rigid-body
-    modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs).
-    single_precision (direct with points only): factor in float32, 1.6x faster, and refine every
-    solve in float64 until the relative residual is below 1e-10; worth it when a factor serves
-    few solves (the image step), not for hundreds of load cases.
-    Attributes: ``method`` (resolved), ``setup_seconds``, ``last_iterations`` (CG iterations per
-    column of the last AMG solve, empty for direct; refinement steps of a single-precision solve).
+    (a factor of A_ff: the MKL PARDISO Cholesky factor where pypardiso is installed, see
+    ``pardiso.py``; else SuperLU, in a nested-dissection order from ``ordering.py`` when ``points``
+    are given, else COLAMD), "amg" (CG preconditioned by smoothed-aggregation AMG with rigid-body
+    modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs; default
+    ``PARDISO_DIRECT_MAX_DOFS`` with PARDISO, ``DIRECT_MAX_DOFS`` with SuperLU).
+    direct_backend: "auto" (PARDISO where available), "pardiso" or "superlu".
+    single_precision (SuperLU with points only; PARDISO is fast enough in float64): factor in
+    float32, 1.6x faster, and refine every solve in float64 until the relative residual is below
+    1e-10; worth it when a factor serves few solves (the image step), not for hundreds of load cases.
+    Attributes: ``method`` (resolved), ``backend`` (which factor or "amg"), ``setup_seconds``,
+    ``last_iterations`` (CG iterations per column of the last AMG solve, empty for direct;
+    refinement steps of a single-precision solve).
     """
 
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                  points: np.ndarray | None = None, rtol: float = 1e-8, maxiter: int = 500,
-                 direct_max_dofs: int = DIRECT_MAX_DOFS, progress: Progress = None,
-                 single_precision: bool = False) -> None:
+                 direct_max_dofs: int | None = None, progress: Progress = None,
+                 single_precision: bool = False, direct_backend: str = "auto") -> None:
         A = sp.csr_matrix(A)
         n_dofs = A.shape[0]
         if A.shape != (n_dofs, n_dofs) or n_dofs % 3:
@@ -296,6 +318,9 @@ class LinearSolver:
         self.free_dofs = np.flatnonzero(~fixed)
         n_free = self.free_dofs.size
         if method == "auto":
+            if direct_max_dofs is None:
+                pardiso_factor = _direct_backend(direct_backend, points is not None) == "pardiso"
+                direct_max_dofs = PARDISO_DIRECT_MAX_DOFS if pardiso_factor else DIRECT_MAX_DOFS
             method = "direct" if n_free <= direct_max_dofs or points is None else "amg"
             if n_free > direct_max_dofs and points is None:
                 logger.warning("%d free dofs but no points given: using the slow direct solver; pass "
@@ -305,26 +330,36 @@ class LinearSolver:
         if method == "amg" and points is None:
             raise InputError("the AMG solver needs the node coordinates (points=...) for its rigid-body modes")
         self.method = method
-        self.single_precision = bool(single_precision) and method == "direct" and points is not None
+        #: "pardiso" (MKL Cholesky, when pypardiso is installed), "superlu-nd" (SuperLU in a
+        #: nested-dissection order), "superlu-colamd" (no points given) or "amg".
+        self.backend = "amg" if method == "amg" else _direct_backend(direct_backend, points is not None)
+        self.single_precision = bool(single_precision) and self.backend == "superlu-nd"
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
         self._A_ff = A[self.free_dofs][:, self.free_dofs].tocsr()
         self._A_fc = A[self.free_dofs][:, self.fixed_dofs].tocsr()
         start = time.perf_counter()
+        if progress is not None:
+            progress(0.0, f"setting up {self.backend} solver ({n_free} free dofs)")
+        if self.backend == "pardiso":  # all cores: no thread limit
+            self._lu = pardiso.CholeskyFactor(self._A_ff)
+        else:
+            self._setup_one_thread(A, fixed, points)
+        self.setup_seconds = time.perf_counter() - start
+        logger.info("%s solver (%s): %d free dofs, setup %.2f s", method, self.backend, n_free, self.setup_seconds)
+
+    def _setup_one_thread(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray | None) -> None:
+        """SuperLU or AMG setup with one BLAS thread (faster for their many small dense blocks)."""
         with threadpool_limits(limits=1):
-            if progress is not None:
-                progress(0.0, f"setting up {method} solver ({n_free} free dofs)")
-            if method == "direct" and points is not None:  # nested dissection: ~1.7x faster than COLAMD
+            if self.backend == "superlu-nd":  # nested dissection: ~1.7x faster than COLAMD
                 perm = order_free_dofs(A, self.free_dofs, np.asarray(points, dtype=float))
                 self._lu = factor_with_order(self._A_ff.astype(np.float32) if self.single_precision else self._A_ff,
                                              perm)
-            elif method == "direct":
+            elif self.backend == "superlu-colamd":
                 self._lu = spla.splu(self._A_ff.tocsc(), permc_spec="COLAMD")
             else:
                 self._setup_amg(A, fixed, np.asarray(points, dtype=float))
-        self.setup_seconds = time.perf_counter() - start
-        logger.info("%s solver: %d free dofs, setup %.2f s", method, n_free, self.setup_seconds)
 
     def _setup_amg(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray) -> None:
         import pyamg
@@ -377,11 +412,11 @@ class LinearSolver:
             P = np.broadcast_to(P.reshape(self.n_dofs, -1), (self.n_dofs, k))
             U[self.fixed_dofs] = P[self.fixed_dofs]
         b = R[self.free_dofs] - self._A_fc @ U[self.fixed_dofs]
-        with threadpool_limits(limits=1):
-            if self.method == "direct":
-                U[self.free_dofs] = self._solve_direct(b)
-            else:
-                U[self.free_dofs] = self._solve_amg(b)
+        if self.backend == "pardiso":
+            U[self.free_dofs] = self._solve_direct(b)
+        else:
+            with threadpool_limits(limits=1):
+                U[self.free_dofs] = self._solve_direct(b) if self.method == "direct" else self._solve_amg(b)
         return U[:, 0] if single else U
 
     def _solve_direct(self, b: np.ndarray) -> np.ndarray:
@@ -437,9 +472,11 @@ def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                 points: np.ndarray | None = None, **kwargs) -> LinearSolver:
     """Build a ``LinearSolver`` for A (3n, 3n) with the given fixed dofs (indices or mask).
 
-    method: "auto" (direct up to ``DIRECT_MAX_DOFS`` free dofs, AMG-CG above), "direct" or "amg".
+    method: "auto" (direct up to ``PARDISO_DIRECT_MAX_DOFS`` free dofs with PARDISO,
+    ``DIRECT_MAX_DOFS`` with SuperLU, AMG-CG above), "direct" or "amg".
     points (n, 3) LPS mm are needed for AMG (rigid-body modes) and for "auto" to choose AMG.
-    Extra keyword arguments (rtol, maxiter, direct_max_dofs, progress) go to ``LinearSolver``.
+    Extra keyword arguments (rtol, maxiter, direct_max_dofs, progress, single_precision,
+    direct_backend) go to ``LinearSolver``.
     """
     return LinearSolver(A, fixed_dofs, method=method, points=points, **kwargs)
 

@@ -14,7 +14,7 @@ import numpy as np
 import logging
 import time
 
-from . import distance, fitting, masks, mechanics, meshing, regions, resample, surfaces
+from . import distance, fitting, masks, mechanics, meshing, pardiso, regions, resample, surfaces
 from .geometry import TENSOR_COMPONENTS, ImageGeometry
 from .io import InputError
 from .mesh import TetMesh, boundary_facets, tet_signed_volumes
@@ -140,12 +140,19 @@ STAGES = ["masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "
 #: 2.9 GB, 0.1 s per load case, against 1059 s of AMG-CG for the pressure field's 256 cases.
 FIT_DIRECT_MAX_DOFS = 60_000
 PRESSURE_FIELD_DIRECT_MAX_DOFS = 150_000
+#: With PARDISO's Cholesky (pardiso.py) the factor is 4-15x cheaper: it serves every fit up to
+#: 300 k dofs (about 600 k tets; on the 1 mm box 104 k dofs factor in 3.6 s, 517 k take 75 s and
+#: 9.3 GB, above the 8 GB bar, benchmarks/results/solver.md).
+PARDISO_FIT_DIRECT_MAX_DOFS = 300_000
 
 
 def _fit_solver_method(requested: str, mesh: TetMesh, fine: str) -> str:
     if requested != "auto":
         return requested
-    limit = PRESSURE_FIELD_DIRECT_MAX_DOFS if fine == "pressure-field" else FIT_DIRECT_MAX_DOFS
+    if pardiso.available():
+        limit = PARDISO_FIT_DIRECT_MAX_DOFS
+    else:
+        limit = PRESSURE_FIELD_DIRECT_MAX_DOFS if fine == "pressure-field" else FIT_DIRECT_MAX_DOFS
     return "direct" if 3 * mesh.n_nodes <= limit else "amg"
 
 
@@ -323,7 +330,8 @@ def register(
         "frame": "LPS",
         "units": {"length": "mm", "stress": "kPa", "strain": "1"},
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
-                    "load_basis": options.load_basis, "solver": solver.method, "smoothing_mm": smoothing},
+                    "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
+                    "smoothing_mm": smoothing},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume},
         "mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets, **quality.as_dict(),

@@ -388,11 +388,25 @@ def parse_requirements(text: str) -> list[tuple[str, str]]:
     return out
 
 
+def _applies_here(line: str) -> bool:
+    """False when the requirement's environment marker (after ';') excludes this platform, e.g.
+    pypardiso on an Apple-silicon Mac; True without a marker or when ``packaging`` is missing."""
+    if ";" not in line:
+        return True
+    try:
+        from packaging.markers import Marker
+    except ImportError:
+        return True
+    return Marker(line.split(";", 1)[1].strip()).evaluate()
+
+
 def missing_distributions(requirements: list[tuple[str, str]]) -> list[str]:
-    """Requirement lines whose distribution is not installed in this Python (version specifiers
-    are not checked; that is pip's job)."""
+    """Requirement lines for this platform whose distribution is not installed in this Python
+    (version specifiers are not checked; that is pip's job)."""
     missing = []
     for name, line in requirements:
+        if not _applies_here(line):
+            continue
         try:
             importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:

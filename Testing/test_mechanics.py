@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from LungFERegLib import mechanics as M
+from LungFERegLib import pardiso
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, boundary_facets, tet_signed_volumes
 
@@ -328,15 +329,48 @@ def test_ordered_and_single_precision_factors_match_colamd(mid_problem):
     refinement solve the same system as SuperLU's own COLAMD order."""
     mesh, K, fixed_nodes, loads = mid_problem
     fixed = M.node_dofs(fixed_nodes)
-    reference = M.make_solver(K, fixed, method="direct").solve(loads)
-    ordered = M.make_solver(K, fixed, method="direct", points=mesh.points)
-    single = M.make_solver(K, fixed, method="direct", points=mesh.points, single_precision=True)
+    colamd = M.make_solver(K, fixed, method="direct", direct_backend="superlu")
+    assert colamd.backend == "superlu-colamd"
+    reference = colamd.solve(loads)
+    ordered = M.make_solver(K, fixed, method="direct", points=mesh.points, direct_backend="superlu")
+    single = M.make_solver(K, fixed, method="direct", points=mesh.points, single_precision=True,
+                           direct_backend="superlu")
+    assert ordered.backend == single.backend == "superlu-nd"
     assert single.single_precision and not ordered.single_precision
     scale = np.linalg.norm(reference)
     assert np.linalg.norm(ordered.solve(loads) - reference) < 1e-10 * scale
     u_single = single.solve(loads)
     assert 0 < len(single.last_iterations) <= 6  # float32 alone is not accurate enough: refined
     assert np.linalg.norm(u_single - reference) < 1e-8 * scale
+
+
+@pytest.mark.skipif(not pardiso.available(), reason="pypardiso (MKL) is not installed on this platform")
+def test_pardiso_cholesky_matches_superlu(mid_problem):
+    """The PARDISO factor, the default where MKL is installed, solves the same systems as SuperLU:
+    several load columns at once, one column, and prescribed (non-zero) fixed dofs."""
+    mesh, K, fixed_nodes, loads = mid_problem
+    fixed = M.node_dofs(fixed_nodes)
+    reference = M.make_solver(K, fixed, method="direct", direct_backend="superlu")
+    chol = M.make_solver(K, fixed, method="direct", points=mesh.points)
+    assert chol.backend == "pardiso" and not chol.single_precision
+    prescribed = np.zeros(K.shape[0])
+    prescribed[fixed] = np.random.default_rng(3).uniform(-0.1, 0.1, fixed.size)
+    expected = reference.solve(loads, prescribed=prescribed)
+    scale = np.linalg.norm(expected)
+    assert np.linalg.norm(chol.solve(loads, prescribed=prescribed) - expected) < 1e-10 * scale
+    assert np.linalg.norm(chol.solve(loads[:, 1], prescribed=prescribed) - expected[:, 1]) < 1e-10 * scale
+    with pytest.raises(InputError, match="backend"):
+        M.make_solver(K, fixed, method="direct", direct_backend="cholmod")
+
+
+def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
+    mesh, K, fixed_nodes, _ = mid_problem
+    monkeypatch.setenv(pardiso.BACKEND_VARIABLE, "superlu")
+    assert not pardiso.available()
+    solver = M.make_solver(K, M.node_dofs(fixed_nodes), method="direct", points=mesh.points)
+    assert solver.backend == "superlu-nd"
+    with pytest.raises(InputError, match="pypardiso"):
+        M.make_solver(K, M.node_dofs(fixed_nodes), method="direct", direct_backend="pardiso")
 
 
 def test_amg_with_partly_fixed_nodes_matches_direct():
@@ -381,8 +415,9 @@ def test_solver_failures_are_reported():
         M.make_solver(K, bottom, method="amg")
     with pytest.raises(InputError, match="method"):
         M.make_solver(K, bottom, method="cholesky")
-    with pytest.raises(RuntimeError, match="anchored|singular"):
-        M.make_solver(K, M.node_dofs(np.array([0])), method="direct").solve(load)
+    for backend in ("superlu", "auto"):  # "auto" is PARDISO where MKL is installed
+        with pytest.raises(RuntimeError, match="anchored|singular"):
+            M.make_solver(K, M.node_dofs(np.array([0])), method="direct", direct_backend=backend).solve(load)
 
 
 def test_check_anchored():

@@ -312,3 +312,8 @@ def test_requirements_parsing_and_missing():
     missing = sa.missing_distributions(reqs)
     assert "surely-not-a-real-dist-xyz==1" in missing
     assert "numpy>=1.0" not in missing
+    # environment markers: a package for another platform is never "missing" here
+    marked = sa.parse_requirements('absent-dist-a>=1; sys_platform == "no-such-os"\n'
+                                   'absent-dist-b>=1; python_version >= "3"\n')
+    assert [name for name, _ in marked] == ["absent-dist-a", "absent-dist-b"]
+    assert sa.missing_distributions(marked) == ['absent-dist-b>=1; python_version >= "3"']

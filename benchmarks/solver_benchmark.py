@@ -3,6 +3,7 @@
 Usage (from the repository root):
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/solver_benchmark.py [--sizes 50000 200000 1000000]
+        [--direct-max-tets 60000] [--pardiso-max-tets 1100000]
 
 Each mesh size runs in its own subprocess so that the peak resident memory (getrusage maxrss) is
 that of one case. The mesh is a structured box (each hex split into 6 tets, interior nodes jittered
@@ -72,8 +73,8 @@ def peak_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # KiB -> GiB
 
 
-def run_case(target_tets: int, direct_max_tets: int) -> dict:
-    from LungFERegLib import mechanics as M
+def run_case(target_tets: int, direct_max_tets: int, pardiso_max_tets: int) -> dict:
+    from LungFERegLib import mechanics as M, pardiso
 
     cells = max(2, round((target_tets / 6) ** (1 / 3)))
     out: dict = {}
@@ -103,17 +104,29 @@ def run_case(target_tets: int, direct_max_tets: int) -> dict:
     out["amg_levels"] = len(amg._amg.levels)
     out["amg_peak_gb"] = peak_gb()
     out["max_u_mm"] = float(np.abs(u_amg).max())
-    if mesh.n_tets <= direct_max_tets:
+    for name, backend, limit in (("direct", "superlu", direct_max_tets), ("pardiso", "pardiso", pardiso_max_tets)):
+        if mesh.n_tets > limit or (backend == "pardiso" and not pardiso.available()):
+            continue
         t = time.perf_counter()
-        direct = M.make_solver(K, fixed, method="direct")
-        out["direct_setup_s"] = time.perf_counter() - t
+        direct = M.make_solver(K, fixed, method="direct", points=mesh.points, direct_backend=backend)
+        out[f"{name}_setup_s"] = time.perf_counter() - t
         t = time.perf_counter()
         u_direct = direct.solve(load)
-        out["direct_solve_s"] = time.perf_counter() - t
-        out["amg_vs_direct_rel"] = float(np.linalg.norm(u_amg - u_direct) / np.linalg.norm(u_direct))
-        out["direct_peak_gb"] = peak_gb()
+        out[f"{name}_solve_s"] = time.perf_counter() - t
+        out[f"amg_vs_{name}_rel"] = float(np.linalg.norm(u_amg - u_direct) / np.linalg.norm(u_direct))
+        del direct
+        out[f"{name}_peak_gb"] = peak_gb()
     out["peak_gb"] = peak_gb()
     return out
+
+
+def _version(distribution: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(distribution)
+    except PackageNotFoundError:
+        return "not installed"
 
 
 def fmt(value, spec: str = ".2f") -> str:
@@ -122,14 +135,16 @@ def fmt(value, spec: str = ".2f") -> str:
 
 def table(rows: list[dict]) -> str:
     head = ("| tets | nodes | free dofs | assembly s | AMG setup s | AMG solve s | AMG iters | "
-            "direct factor s | direct solve s | rel. diff AMG/direct | peak GB |")
+            "SuperLU factor s | SuperLU solve s | PARDISO factor s | PARDISO solve s | "
+            "rel. diff AMG/PARDISO | peak GB after SuperLU | peak GB |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lines.append(
             f"| {r['tets']:,} | {r['nodes']:,} | {r['free_dofs']:,} | {fmt(r['assembly_s'])} | "
             f"{fmt(r['amg_setup_s'])} | {fmt(r['amg_solve_s'])} | {r['amg_iterations']} | "
             f"{fmt(r.get('direct_setup_s'))} | {fmt(r.get('direct_solve_s'), '.3f')} | "
-            f"{fmt(r.get('amg_vs_direct_rel'), '.1e')} | {fmt(r['peak_gb'])} |")
+            f"{fmt(r.get('pardiso_setup_s'))} | {fmt(r.get('pardiso_solve_s'), '.3f')} | "
+            f"{fmt(r.get('amg_vs_pardiso_rel'), '.1e')} | {fmt(r.get('direct_peak_gb'))} | {fmt(r['peak_gb'])} |")
     return "\n".join(lines)
 
 
@@ -138,17 +153,20 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[50_000, 200_000, 1_000_000])
     parser.add_argument("--direct-max-tets", type=int, default=60_000,
                         help="run SuperLU only up to this many tets (it is far slower above)")
+    parser.add_argument("--pardiso-max-tets", type=int, default=1_100_000,
+                        help="run the PARDISO Cholesky factor (where pypardiso is installed) up to this many tets")
     parser.add_argument("--case", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.case is not None:
-        print(json.dumps(run_case(args.case, args.direct_max_tets)))
+        print(json.dumps(run_case(args.case, args.direct_max_tets, args.pardiso_max_tets)))
         return
     env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"))
     rows = []
     for size in args.sizes:
         done = subprocess.run([sys.executable, __file__, "--case", str(size),
-                               "--direct-max-tets", str(args.direct_max_tets)],
+                               "--direct-max-tets", str(args.direct_max_tets),
+                               "--pardiso-max-tets", str(args.pardiso_max_tets)],
                               capture_output=True, text=True, env=env, check=True)
         rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
@@ -160,17 +178,19 @@ def main() -> None:
         "# FE mechanics solver benchmark",
         "",
         f"- command: `OPENBLAS_NUM_THREADS={env['OPENBLAS_NUM_THREADS']} {Path(sys.executable).name} "
-        f"benchmarks/solver_benchmark.py --sizes {' '.join(map(str, args.sizes))}`",
+        f"benchmarks/solver_benchmark.py --sizes {' '.join(map(str, args.sizes))} "
+        f"--direct-max-tets {args.direct_max_tets} --pardiso-max-tets {args.pardiso_max_tets}`",
         f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs (shared with other jobs), Python {platform.python_version()}",
         f"- versions: numpy {np.__version__}, scipy {scipy.__version__}, scikit-fem {skfem.__version__}, "
-        f"pyamg {pyamg.__version__}",
+        f"pyamg {pyamg.__version__}, pypardiso {_version('pypardiso')}, mkl {_version('mkl')}",
         f"- date: {time.strftime('%Y-%m-%d %H:%M')}",
         "- problem: structured box, 1 mm spacing, 6 tets per cell, interior nodes jittered 15 %; "
         "E = 5 kPa, nu = 0.4; base z = 0 fixed (all components); 0.1 kPa outward traction elsewhere.",
         "- assembly: scikit-fem vector P1, intorder=1, chunks of 250 k tets. AMG: pyamg smoothed "
         "aggregation on BSR 3x3 with the 6 rigid-body modes, symmetric block Gauss-Seidel, as CG "
-        "preconditioner, rtol 1e-8. Direct: SuperLU (COLAMD), only where feasible.",
+        "preconditioner, rtol 1e-8. Direct: SuperLU in our nested-dissection order (ordering.py), only "
+        "where feasible; MKL PARDISO Cholesky (pardiso.py, METIS order, all cores) where pypardiso is installed.",
         "- peak GB: maximum resident set size of the process running that case (all stages).",
         "",
         "",
