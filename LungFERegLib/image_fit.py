@@ -25,7 +25,8 @@ noise no more than it penalises the smooth strain the lung really undergoes, the
 Gauss–Newton on u: each iteration linearises I_EI at the current positions (image gradient in world
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
 (G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the
-mechanics (a float32 factor per smoothing level, refined in float64).
+mechanics: one factor per smoothing level (PARDISO's Cholesky, or a float32 SuperLU factor refined
+in float64), reused by the later iterations of that level, which only rebuild the right-hand side.
 Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm).
 """
 
@@ -59,16 +60,24 @@ def smoothed(image: np.ndarray, geometry: ImageGeometry, sigma_mm: float) -> np.
     return ndimage.gaussian_filter(np.asarray(image, dtype=float), sigma_voxels, mode="nearest")
 
 
-def sample_with_gradient(image: np.ndarray, geometry: ImageGeometry, points_lps: np.ndarray
+def index_gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Central-difference derivatives (dI/di, dI/dj, dI/dk) of an image (k, j, i), per voxel step;
+    computed once per smoothing level and passed to ``sample_with_gradient``."""
+    d_dk, d_dj, d_di = np.gradient(image)
+    return d_di, d_dj, d_dk
+
+
+def sample_with_gradient(image: np.ndarray, geometry: ImageGeometry, points_lps: np.ndarray,
+                         gradients: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """Trilinear value (p,) and world-axis (LPS) gradient (p, 3) of an image (k, j, i) at points
-    (p, 3) LPS mm. Points outside the grid take the nearest border value (zero gradient there)."""
+    (p, 3) LPS mm. Points outside the grid take the nearest border value (zero gradient there).
+    gradients: ``index_gradients(image)``, computed here when not given."""
     ijk = geometry.lps_to_index(points_lps)
     coords = ijk[:, ::-1].T  # map_coordinates wants (k, j, i)
     value = ndimage.map_coordinates(image, coords, order=1, mode="nearest")
-    d_dk, d_dj, d_di = np.gradient(image)
-    d_index = np.stack([ndimage.map_coordinates(d, coords, order=1, mode="nearest") for d in (d_di, d_dj, d_dk)],
-                       axis=1)
+    d_index = np.stack([ndimage.map_coordinates(d, coords, order=1, mode="nearest")
+                        for d in (gradients or index_gradients(image))], axis=1)
     a = geometry.direction_matrix @ np.diag(geometry.spacing)  # x = A ijk
     return value, d_index @ np.linalg.inv(a)  # dI/dx = dI/dijk  dijk/dx
 
@@ -121,7 +130,7 @@ def fine_image(
     youngs_modulus_kpa: float,
     mesh_size_mm: float,
     levels_mm: tuple[float, ...] = (1.5, 0.5),
-    iterations_per_level: int = 5,
+    iterations_per_level: int | tuple[int, ...] = 5,
     alpha: float = 0.3,
     beta: float = 1.0,
     smoothness: float = 30.0,
@@ -139,7 +148,12 @@ def fine_image(
     in benchmarks/fine_methods.py. Voxels closer than boundary_margin_mm to
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
+    iterations_per_level: one count for every level, or one per level.
     Returns the fitted u (n, 3) LPS mm."""
+    counts = ((iterations_per_level,) * len(levels_mm) if isinstance(iterations_per_level, int)
+              else tuple(iterations_per_level))
+    if len(counts) != len(levels_mm):
+        raise ValueError(f"{len(counts)} iteration counts for {len(levels_mm)} smoothing levels {levels_mm}")
     flat, tet_of_voxel, weights = locate_inside(mesh, ee_geometry)
     depth = ndimage.distance_transform_edt(np.asarray(ee_lung, bool), sampling=ee_geometry.spacing[::-1])
     keep = depth.reshape(-1)[flat] > boundary_margin_mm
@@ -162,23 +176,24 @@ def fine_image(
     u = coarse.displacement.copy()
     history = [coarse.rms_residual_mm]
     image_rms: list[float] = []
-    total = len(levels_mm) * iterations_per_level
+    total = sum(counts)
     step = 0
-    for sigma in levels_mm:
+    for sigma, count in zip(levels_mm, counts):
         fixed_image = smoothed(ee_ct, ee_geometry, sigma)
         moving_image = smoothed(ei_ct, ei_geometry, sigma)
         reference = ndimage.map_coordinates(fixed_image, np.stack([k, j, i]), order=1) - AIR_HU
         spread = max(float(np.std(reference)), 1.0)
         threshold = 2.0 * spread
+        moving_gradients = index_gradients(moving_image)
 
         def image_residual(u_now):
+            """(residual (v,), I_EI value (v,), its LPS gradient (v, 3), F per tet (m, 3, 3)) at u_now."""
             positions = voxels + shape_functions @ u_now
-            value, gradient = sample_with_gradient(moving_image, ei_geometry, positions)
+            value, gradient = sample_with_gradient(moving_image, ei_geometry, positions, moving_gradients)
             deformation = mechanics.displacement_gradient(mesh, u_now, gradients) + np.eye(3)
             return np.linalg.det(deformation)[tet_of_voxel] * (value - AIR_HU) - reference, value, gradient, deformation
 
-        def objective(u_now, springs):
-            residual = image_residual(u_now)[0]
+        def objective(u_now, residual, springs):
             d = u_now.ravel() - u_c
             spring_matrix, spring_rhs = springs
             x = u_now.ravel()
@@ -187,32 +202,35 @@ def fine_image(
                     + 0.5 * x @ (jumps @ x) + surface_weight * surface)
 
         solver = None
-        for _ in range(iterations_per_level):
+        state = image_residual(u)
+        for _ in range(count):
             step += 1
-            residual, value, gradient, deformation = image_residual(u)
+            residual, value, gradient, deformation = state
             image_rms.append(float(np.sqrt(np.mean(residual**2))))
             robust = _huber_weights(residual, threshold) / (spread**2 * len(residual))
             g_matrix = _residual_jacobian(mesh, tet_of_voxel, weights, value, gradient, deformation, gradients)
             springs = surface_spring_system(u, surf, target, tree, n)
             spring_matrix, spring_rhs = springs
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
-            system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
-                      + surface_weight * spring_matrix).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
             if solver is None:  # one factorisation per level: later iterations reuse it (modified GN)
+                system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
+                          + surface_weight * spring_matrix).tocsr()
                 solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
                                                single_precision=True)
             du = solver.solve(rhs).reshape(-1, 3)
-            current = objective(u, springs)
+            current = objective(u, residual, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing
-                if inverted_elements(mesh, u + du) == 0 and objective(u + du, springs) < current:
-                    u = u + du
-                    break
+                if inverted_elements(mesh, u + du) == 0:
+                    trial = image_residual(u + du)  # kept for the next iteration when accepted
+                    if objective(u + du, trial[0], springs) < current:
+                        u, state = u + du, trial
+                        break
                 du *= 0.5
             if progress is not None:
                 progress(step / total, f"image level {sigma:g} mm: intensity rms {image_rms[-1]:.1f} HU")
         history.append(image_rms[-1])
-    info = {"levels_mm": list(levels_mm), "iterations_per_level": iterations_per_level, "alpha": alpha,
+    info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
             "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size)}
     return FitResult(u, {}, step, surface_plane_rms(u, surf, target, tree), history, info)

@@ -143,3 +143,12 @@ def test_image_step_recovers_a_constant_strain_field(affine_case):
     assert np.sqrt(np.mean(np.sum((image.grid_displacement[deep] - expected) ** 2, axis=1))) < 0.3
     intensity_rms = image.summary["loads"]["fine_info"]["image_rms_HU"]
     assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
+    counts = image.summary["loads"]["fine_info"]["iterations_per_level"]
+    assert counts == [5, 5] and len(intensity_rms) == sum(counts)  # one entry per Gauss-Newton step
+
+
+def test_iteration_counts_must_match_the_levels():
+    from LungFERegLib.image_fit import fine_image
+
+    with pytest.raises(ValueError, match="3 iteration counts for 2 smoothing levels"):
+        fine_image(*[None] * 13, levels_mm=(1.5, 0.5), iterations_per_level=(4, 3, 2))
