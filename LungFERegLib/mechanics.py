@@ -25,9 +25,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
+from . import pardiso
 from .io import InputError
 from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
-from . import pardiso
 from .ordering import factor_with_order, order_free_dofs
 
 logger = logging.getLogger(__name__)

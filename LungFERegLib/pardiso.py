@@ -62,17 +62,12 @@ class CholeskyFactor:
         upper.sort_indices()
         self._upper = upper
         self._solver = PyPardisoSolver(mtype=2)
-        self._error = PyPardisoError
         weakref.finalize(self, self._solver.free_memory, True)
         try:
             self._solver.factorize(upper)
         except PyPardisoError as error:
             raise RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
                                "check that every mesh component is anchored (mechanics.check_anchored)") from error
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self._upper.shape
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x with A x = b; b (n,) or (n, k) float64, x of the same shape."""
