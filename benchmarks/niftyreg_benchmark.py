@@ -14,7 +14,8 @@ What it does (DESIGN.md §6-7, issue 5):
    (FE vs NiftyReg), with run times;
 6. prints the machine and the commands, and writes ``benchmarks/results/niftyreg.md``.
 
-Usage: ``.venv/bin/python benchmarks/niftyreg_benchmark.py [--work DIR] [--threads 2] [--skip-fe]``
+Usage: ``.venv/bin/python benchmarks/niftyreg_benchmark.py [--work DIR] [--threads 2] [--skip-fe]
+[--lncc] [--spacing MM] [--report FILE]``
 """
 
 from __future__ import annotations
@@ -125,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="NiftyReg's own virtualenv (built there if missing)")
     parser.add_argument("--threads", type=int, default=2, help="OpenMP threads for reg_f3d (-omp)")
     parser.add_argument("--seed", type=int, default=0, help="phantom seed")
+    parser.add_argument("--spacing", type=float, default=None, metavar="MM",
+                        help="phantom voxel size in mm (default: the shipped phantom's 0.6 mm); reg_f3d's "
+                             "work grows with the voxel count, LungFEReg's with the mesh")
     parser.add_argument("--skip-fe", action="store_true", help="do not run lungfereg run")
     parser.add_argument("--skip-defaults", action="store_true", help="do not run reg_f3d with defaults")
     parser.add_argument("--lncc", action="store_true",
@@ -151,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.reuse and (ph / "truth.json").exists() and "phantom" in times:
         t_phantom = times["phantom"]
     else:
-        t_phantom = times["phantom"] = run([lungfereg, "phantom", ph, "--seed", str(args.seed), "--overwrite"])
+        spacing = [] if args.spacing is None else ["--spacing", *[str(args.spacing)] * 3]
+        t_phantom = times["phantom"] = run([lungfereg, "phantom", ph, "--seed", str(args.seed), *spacing,
+                                            "--overwrite"])
 
     ee_mask, g = read_mask(ph / "ee_mask.nii.gz")
     truth = {c: read_image(ph / f"truth_strain_{c}.nii.gz")[0].astype(float) for c in TENSOR_COMPONENTS}
@@ -232,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
             fe_note = f"`lungfereg run` failed (exit {exc.returncode}): {(exc.stderr or '')[-600:].strip()}"
             log(fe_note)
 
-    write_report(args.report, rows, fe_vs_nr, fe_note, bindir, g, ee_mask, t_phantom, args.threads)
+    write_report(args.report, rows, fe_vs_nr, fe_note, bindir, g, ee_mask, t_phantom, args.threads, args.seed)
     (args.report.with_suffix(".json")).write_text(json.dumps(
         {"machine": machine(), "rows": rows, "fe_vs_niftyreg": {k: v["comparison"]["whole_lung"]
                                                                   for k, v in fe_vs_nr.items()},
@@ -246,10 +252,10 @@ def _fmt(value, digits=3) -> str:
 
 
 def write_report(path: Path, rows: dict, fe_vs_nr: dict, fe_note: str | None, bindir: Path, g, mask,
-                 t_phantom: float, threads: int) -> None:
+                 t_phantom: float, threads: int, seed: int) -> None:
     lines = ["# NiftyReg vs LungFEReg on the synthetic phantom", "",
              f"Machine: {machine()}. NiftyReg 1.5.70rc1 (PyPI build, {bindir}), reg_f3d -omp {threads}.",
-             f"Phantom: `lungfereg phantom` seed default, grid {g.size} voxels of {tuple(round(s, 3) for s in g.spacing)} mm, "
+             f"Phantom: `lungfereg phantom` seed {seed}, grid {g.size} voxels of {tuple(round(s, 3) for s in g.spacing)} mm, "
              f"{int(mask.sum())} EE lung voxels ({t_phantom:.1f} s to make). Statistics inside `ee_mask`, LPS axes.",
              "Registration strain: the `-cpp` grid evaluated by `LungFERegLib.registration_fields` on the EE grid, "
              "central differences. The first row is the floor: the true displacement through the same "
