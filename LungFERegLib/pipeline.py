@@ -322,7 +322,7 @@ def register(
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")
     grid_u = resample.fill_outside_nearest(point_grid["displacement"], inside, reference_geometry)
-    grid_strain = {name: np.where(inside, value, 0.0) for name, value in cell_grid.items()}
+    grid_strain = cell_grid  # 0 outside the mesh already (resample.mesh_to_grid)
     timings = stages.finish()
 
     volumes = tet_signed_volumes(mesh.points, mesh.tets)

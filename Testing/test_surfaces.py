@@ -77,6 +77,8 @@ def test_is_watertight_detects_holes_and_flips():
     flipped = triangles.copy()
     flipped[0] = flipped[0, [0, 2, 1]]
     assert not is_watertight(flipped)  # inconsistent orientation
+    assert not is_watertight(np.vstack([triangles, triangles]))  # every edge shared by four triangles
+    assert is_watertight(np.vstack([triangles, triangles + 8]))  # two separate closed cubes
     assert enclosed_volume(points, triangles[:, [0, 2, 1]]) == pytest.approx(-1.0)
     assert surface_area(points, triangles) == pytest.approx(6.0)
 
