@@ -75,7 +75,7 @@ class RegistrationResult:
     facets: (f, 3) boundary triangles of ee_mesh; facet_regions: (f,) region codes (regions.py).
     element_strain: name -> (m,) per-tet values (xx..yz, J, e1..e3, E_xx..E_yz).
     reference_geometry: output grid. grid_displacement: (k, j, i, 3) on it;
-    grid_strain: name -> (k, j, i), 0 outside the lung; grid_lung_mask: (k, j, i) bool.
+    grid_strain: name -> (k, j, i) float32, 0 outside the lung; grid_lung_mask: (k, j, i) bool.
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
@@ -317,7 +317,7 @@ def register(
 
     stages.start("resampling")
     inside, point_grid, cell_grid = resample.mesh_to_grid(
-        mesh, reference_geometry, {"displacement": u}, element_strain)
+        mesh, reference_geometry, {"displacement": u}, element_strain, cell_dtype=np.float32)
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")

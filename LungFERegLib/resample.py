@@ -146,14 +146,16 @@ def mesh_to_grid(
     point_fields: dict[str, np.ndarray] | None = None,
     cell_fields: dict[str, np.ndarray] | None = None,
     progress: Callable[[float, str], None] | None = None,
+    cell_dtype: type = np.float64,
 ) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Resample mesh fields onto the voxel centres of a grid.
 
     point_fields: name -> (n,) or (n, c) node values (e.g. displacement (n, 3) mm), interpolated
     linearly inside the containing tet (barycentric, exact for P1 fields).
     cell_fields: name -> (m,) or (m, c) per-tet values (e.g. strain), the containing tet's value.
-    progress: optional progress(fraction, message) callback.
-    Returns (inside (k, j, i) bool, point fields (k, j, i[, c]), cell fields (k, j, i[, c]));
+    progress: optional progress(fraction, message) callback. cell_dtype: dtype of the gridded
+    cell fields (float32 halves the memory of many full-grid strain volumes).
+    Returns (inside (k, j, i) bool, point fields (k, j, i[, c]) float64, cell fields (k, j, i[, c]));
     every gridded value is 0 outside the mesh.
     """
     report = progress or (lambda fraction, message: None)
@@ -174,8 +176,8 @@ def mesh_to_grid(
     inside.reshape(-1)[flat] = True
     nodes = mesh.tets[tid]  # (v, 4)
 
-    def scatter(values: np.ndarray) -> np.ndarray:
-        grid = np.zeros(shape + values.shape[1:], dtype=float)
+    def scatter(values: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+        grid = np.zeros(shape + values.shape[1:], dtype=dtype)
         grid.reshape((-1,) + values.shape[1:])[flat] = values
         return grid
 
@@ -184,7 +186,7 @@ def mesh_to_grid(
         values = np.asarray(values, dtype=float)
         w = weights.reshape(weights.shape + (1,) * (values.ndim - 1))
         gridded_points[name] = scatter((values[nodes] * w).sum(axis=1))
-    gridded_cells = {name: scatter(np.asarray(values, dtype=float)[tid]) for name, values in cell_fields.items()}
+    gridded_cells = {name: scatter(np.asarray(values)[tid], cell_dtype) for name, values in cell_fields.items()}
     report(1.0, f"resampling: {int(inside.sum())} voxels inside the mesh")
     return inside, gridded_points, gridded_cells
 
