@@ -27,10 +27,8 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
     """Write a PNG report of a ``RegistrationResult``. extras: optional {"truth_strain": dict of
     (k, j, i) arrays, "mask": (k, j, i) voxels where the truth is defined, "accuracy": dict} from a
     phantom, shown as a recovered-vs-true panel."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure  # no pyplot: no global figure state, no GUI backend
 
     geometry = result.reference_geometry
     inside = result.grid_lung_mask
@@ -39,7 +37,10 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
     centre = np.round(np.argwhere(inside).mean(axis=0)).astype(int)
     extras = extras or {}
 
-    fig, axes = plt.subplots(3, 4, figsize=(18, 13))
+    fig = Figure(figsize=(18, 13))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(3, 4)
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.05, top=0.93, wspace=0.35, hspace=0.3)
     fig.suptitle("LungFEReg report (strain in world LPS axes; slices through the lung centre)")
     for ax, name, cmap in zip(axes[0], ("zz", "xx", "yy", "J"), ("RdBu_r", "RdBu_r", "RdBu_r", "viridis")):
         values = np.where(inside, result.grid_strain[name], np.nan)
@@ -106,10 +107,8 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
         timings = result.summary["timings_s"]
         axes[2, 2].text(0, 1, "timings (s)\n" + "\n".join(f"{k}: {v:.2f}" for k, v in timings.items()),
                         va="top", family="monospace", fontsize=9)
-    fig.tight_layout()
     path = Path(path)
     tmp = path.with_name(f".tmp_{path.name}")
-    fig.savefig(tmp, dpi=80, format="png")
-    plt.close(fig)
+    fig.savefig(tmp, dpi=80, format="png")  # fixed margins: tight_layout would draw the figure twice
     tmp.replace(path)
     return path
