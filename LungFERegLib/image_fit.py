@@ -135,6 +135,7 @@ def fine_image(
     beta: float = 1.0,
     smoothness: float = 30.0,
     boundary_margin_mm: float = 1.5,
+    max_voxels: int = 250_000,
     method: str = "auto",
     progress: Progress | None = None,
 ) -> FitResult:
@@ -149,6 +150,9 @@ def fine_image(
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
     iterations_per_level: one count for every level, or one per level.
+    max_voxels: above this many lung voxels the image term uses a fixed-seed random sample of
+    them (as registration packages sample a percentage), so a clinical CT with millions of lung
+    voxels costs no more memory and time per iteration than this many.
     Returns the fitted u (n, 3) LPS mm."""
     counts = ((iterations_per_level,) * len(levels_mm) if isinstance(iterations_per_level, int)
               else tuple(iterations_per_level))
@@ -158,6 +162,10 @@ def fine_image(
     depth = ndimage.distance_transform_edt(np.asarray(ee_lung, bool), sampling=ee_geometry.spacing[::-1])
     keep = depth.reshape(-1)[flat] > boundary_margin_mm
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]
+    n_lung_voxels = int(flat.size)
+    if flat.size > max_voxels:
+        chosen = np.sort(np.random.default_rng(0).choice(flat.size, size=max_voxels, replace=False))
+        flat, tet_of_voxel, weights = flat[chosen], tet_of_voxel[chosen], weights[chosen]
     if flat.size < 100:
         raise InputError(f"only {flat.size} EE CT voxels fall inside the EE lung mesh: check that --ct covers "
                          "the EE lung and is on the same patient frame as the masks")
@@ -232,5 +240,6 @@ def fine_image(
                 progress(step / total, f"image level {sigma:g} mm: intensity rms {image_rms[-1]:.1f} HU")
         history.append(image_rms[-1])
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
-            "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size)}
+            "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size),
+            "n_lung_voxels": n_lung_voxels}
     return FitResult(u, {}, step, surface_plane_rms(u, surf, target, tree), history, info)

@@ -112,6 +112,11 @@ def _register(case, fine: str):
                              ei_ct=ei_ct if fine == "image" else None)
 
 
+@pytest.fixture(scope="module")
+def image_run(affine_case):
+    return _register(affine_case, "image")
+
+
 def _deep_lung(result, mask: np.ndarray, geometry: ImageGeometry, margin_mm: float = 3.0) -> np.ndarray:
     from scipy import ndimage
 
@@ -119,10 +124,10 @@ def _deep_lung(result, mask: np.ndarray, geometry: ImageGeometry, margin_mm: flo
     return result.grid_lung_mask & (depth > margin_mm)
 
 
-def test_image_step_recovers_a_constant_strain_field(affine_case):
+def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     geometry, ee_mask = affine_case[0], affine_case[1]
     truth = strain_measures(AFFINE - np.eye(3))
-    image = _register(affine_case, "image")
+    image = image_run
     surface_only = _register(affine_case, "pressure-field")
     deep = _deep_lung(image, ee_mask, geometry)
     assert image.summary["mesh"]["inverted_elements"] == 0
@@ -145,6 +150,25 @@ def test_image_step_recovers_a_constant_strain_field(affine_case):
     assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
     counts = image.summary["loads"]["fine_info"]["iterations_per_level"]
     assert counts == [5, 5] and len(intensity_rms) == sum(counts)  # one entry per Gauss-Newton step
+
+
+def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image_run, monkeypatch):
+    """max_voxels: the image term on a fixed-seed random half of the voxels (what a clinical CT
+    with millions of lung voxels gets) still recovers the constant strain."""
+    import functools
+
+    from LungFERegLib import image_fit
+
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    full = image_run.summary["loads"]["fine_info"]["n_lung_voxels"]
+    monkeypatch.setattr(image_fit, "fine_image", functools.partial(image_fit.fine_image, max_voxels=full // 2))
+    sampled = _register(affine_case, "image")
+    info = sampled.summary["loads"]["fine_info"]
+    assert info["n_voxels"] == full // 2 and info["n_lung_voxels"] == full
+    truth = strain_measures(AFFINE - np.eye(3))
+    deep = _deep_lung(sampled, ee_mask, geometry)
+    rms_J = float(np.sqrt(np.mean((sampled.grid_strain["J"][deep] - truth["J"]) ** 2)))
+    assert rms_J < 0.03, rms_J
 
 
 def test_iteration_counts_must_match_the_levels():
