@@ -276,6 +276,32 @@ def fe_metrics(entry: dict) -> dict:
             "timings_s": s["timings_s"], "wall_s": entry["wall_s"], "command": entry["command"]}
 
 
+def hausdorff_split(out: Path) -> dict:
+    """Where the node-set Hausdorff distance of one run comes from, read from its output files:
+    the forward part (predicted EI boundary nodes -> nearest true-EI surface vertex) and the
+    backward part (true-EI vertices -> nearest predicted node), each with the boundary region
+    of the predicted node where it is attained, and the region's share of the worst 1 % of nodes."""
+    from scipy.spatial import cKDTree
+
+    from LungFERegLib import mesh_io
+    from LungFERegLib.regions import REGION_NAMES
+
+    predicted, triangles, _, _ = mesh_io.read_vtp(out / "surface_error.vtp")
+    _, _, _, facet_data = mesh_io.read_vtp(out / "boundary_regions.vtp")  # same nodes and triangles
+    ei_points = mesh_io.read_vtp(out / "surface_ei.vtp")[0]
+    node_region = np.zeros(len(predicted), dtype=int)
+    for corner in range(3):  # a node takes the largest code of its facets (fixed < ... < mediastinal)
+        np.maximum.at(node_region, triangles[:, corner], facet_data["region"].astype(int))
+    forward = cKDTree(ei_points).query(predicted)[0]
+    backward, nearest = cKDTree(predicted).query(ei_points)
+    worst = np.argsort(forward)[-max(1, len(forward) // 100):]
+    names, counts = np.unique(node_region[worst], return_counts=True)
+    return {"forward_mm": float(forward.max()), "forward_region": REGION_NAMES[int(node_region[forward.argmax()])],
+            "backward_mm": float(backward.max()),
+            "backward_region": REGION_NAMES[int(node_region[nearest[backward.argmax()]])],
+            "worst_1pct_forward_regions": {REGION_NAMES[int(k)]: int(c) for k, c in zip(names, counts)}}
+
+
 def validate_case(name: str, args, bindir: Path | None) -> dict:
     ee_rel, ei_rel, number = CASES[name]
     ee, ei = args.data / ee_rel, args.data / ei_rel
@@ -298,6 +324,7 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         try:
             entry = fe_run(ee, ei, out, fine, tets, args.reuse)
             run = fe_metrics(entry)
+            run["hausdorff_split"] = hausdorff_split(out)
             if number is not None:
                 fe_lung, _ = read_mask(out / "lung_mask.nii.gz")
                 in_fe = inside_mask(fe_lung, exp_ijk)
@@ -445,6 +472,18 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
                      f"{run['masks']['volume_ratio']:.3f} | {mm['predicted_volume_mm3'] / mm['volume_mm3']:.3f} | "
                      f"{s['J']['mean']:.3f} ± {s['J']['std']:.3f} | {s['zz']['mean']:.3f} ± {s['zz']['std']:.3f} | "
                      f"{run['solver']} | {run['timings_s']['total']:.0f} |")
+    L += ["", "Where the Hausdorff distance comes from (node sets, from each run's surface_error.vtp, "
+          "boundary_regions.vtp and surface_ei.vtp): forward = predicted EI boundary node -> nearest true-EI "
+          "vertex, backward = true-EI vertex -> nearest predicted node, with the region of the predicted node; "
+          "last column: regions of the worst 1 % of forward distances.", "",
+          "| case | fine | forward max (mm) | at | backward max (mm) | at | worst 1 % forward |", "|---|---|---|---|---|---|---|"]
+    for name, case in cases.items():
+        for label, run in case["runs"].items():
+            h = run.get("hausdorff_split")
+            if h:
+                share = ", ".join(f"{k} {v}" for k, v in h["worst_1pct_forward_regions"].items())
+                L.append(f"| {name} | {label} | {h['forward_mm']:.1f} | {h['forward_region']} | {h['backward_mm']:.1f} | "
+                         f"{h['backward_region']} | {share} |")
     L += ["", "Stage timings (s):", "", "| case | fine | " + " | ".join(STAGE_NAMES) + " |",
           "|---|---|" + "---|" * len(STAGE_NAMES)]
     for name, case in cases.items():
