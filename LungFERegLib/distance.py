@@ -12,10 +12,10 @@ distance appear and every key says which:
 from __future__ import annotations
 
 import numpy as np
-import vtk
 from scipy.spatial import cKDTree
-from vtk.util import numpy_support
+from vtkmodules.util import numpy_support
 
+from . import vtk_imports as vtk
 from .io import InputError
 from .surfaces import to_polydata
 

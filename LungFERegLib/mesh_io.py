@@ -18,9 +18,9 @@ import os
 from pathlib import Path
 
 import numpy as np
-import vtk
-from vtk.util import numpy_support
+from vtkmodules.util import numpy_support
 
+from . import vtk_imports as vtk
 from .io import InputError, atomic_file
 from .mesh import TetMesh, tet_signed_volumes
 from .surfaces import from_polydata, to_polydata

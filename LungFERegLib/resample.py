@@ -14,10 +14,10 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
-import vtk
 from scipy import ndimage
-from vtk.util import numpy_support
+from vtkmodules.util import numpy_support
 
+from . import vtk_imports as vtk
 from .geometry import ImageGeometry
 from .io import InputError
 from .mesh import TET_FACES, TetMesh

@@ -17,10 +17,10 @@ import logging
 from typing import Callable
 
 import numpy as np
-import vtk
 from scipy import ndimage
-from vtk.util import numpy_support
+from vtkmodules.util import numpy_support
 
+from . import vtk_imports as vtk
 from .geometry import ImageGeometry
 from .io import InputError
 

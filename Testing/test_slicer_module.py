@@ -28,7 +28,7 @@ CHECKER = ROOT.parent / "shared" / "tools" / "check_slicer_module.py"
 
 #: Python packages that ship with Slicer 5.10+ (SLICER.md) and may be imported at module level.
 #: packaging: slicer.packaging is built on it (and slicer_adapter's one import of it is guarded).
-SLICER_BUNDLED = {"numpy", "vtk", "qt", "ctk", "slicer", "SimpleITK", "sitkUtils", "scipy", "packaging"}
+SLICER_BUNDLED = {"numpy", "vtk", "vtkmodules", "qt", "ctk", "slicer", "SimpleITK", "sitkUtils", "scipy", "packaging"}
 #: LungFERegLib modules that need only numpy/scipy/vtk/SimpleITK (safe to import at load time).
 LIBRARY_CORE = {"LungFERegLib", "LungFERegLib.slicer_adapter", "LungFERegLib.io", "LungFERegLib.geometry",
                 "LungFERegLib.mesh", "LungFERegLib.strain"}
