@@ -143,7 +143,8 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
 
     Returns the summary row: status "ok", "input_error" (bad input: the message says what to fix)
     or "error" (an unexpected failure: exception type, message and the last traceback line).
-    limit_threads: cap BLAS/OpenMP threads at 1 (used in worker processes of a parallel batch).
+    limit_threads: cap BLAS/OpenMP/MKL threads at 1 (used in worker processes of a parallel batch,
+    so that N jobs do not each start one PARDISO thread per core).
     """
     from contextlib import nullcontext
 
@@ -155,6 +156,9 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
     if limit_threads:
         from threadpoolctl import threadpool_limits
 
+        from . import pardiso
+
+        pardiso.available()  # load MKL first: threadpoolctl limits only the libraries already loaded
         limits = threadpool_limits(limits=1)
     try:
         with limits:

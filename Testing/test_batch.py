@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from LungFERegLib import batch, cli
+from LungFERegLib import batch, cli, pardiso
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError, write_image
 
@@ -138,6 +138,24 @@ def test_unexpected_errors_are_reported_apart_from_input_errors(cases, tmp_path)
     row = batch.run_batch_case(case, tmp_path, options=None)  # a programming error, not bad input
     assert row["status"] == "error" and row["error"].startswith("AttributeError")
     assert row["nodes"] is None
+
+
+def test_parallel_workers_run_with_one_thread_in_every_library(cases, tmp_path, monkeypatch):
+    """limit_threads (the --jobs N workers): BLAS, OpenMP and MKL (PARDISO, loaded lazily) all run
+    one thread during the case, so N jobs do not oversubscribe the cores."""
+    from threadpoolctl import threadpool_info
+
+    seen = {}
+
+    def record_threads(*args, **kwargs):
+        seen.update({info["internal_api"]: info["num_threads"] for info in threadpool_info()})
+        raise InputError("stop after recording")
+
+    monkeypatch.setattr(cli, "run_case", record_threads)
+    case = batch.read_manifest(cases["manifest"])[0]
+    row = batch.run_batch_case(case, tmp_path, options=None, limit_threads=True)
+    assert row["status"] == "input_error" and seen and set(seen.values()) == {1}, seen
+    assert ("mkl" in seen) == pardiso.available(), seen
 
 
 @pytest.mark.parametrize("text, expected", [
