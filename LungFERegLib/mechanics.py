@@ -41,8 +41,8 @@ Progress = Callable[[float, str], None] | None
 DIRECT_MAX_DOFS = 10_000
 
 #: The same switch when the factor is PARDISO's Cholesky (``pardiso.py``): on a 1 mm box
-#: (benchmarks/results/solver.md) it factors 104 k free dofs in 3.6 s, about AMG-CG's setup plus
-#: one solve (3.8 s), and 517 k in 75 s at 9.3 GB peak, where AMG-CG takes 23 s and 2.7 GB.
+#: (benchmarks/results/solver.md) it factors 105 k free dofs in 3.6 s, about AMG-CG's setup plus
+#: one solve (4.2 s), and 517 k in 71 s at 9.2 GB peak, where AMG-CG takes 22 s.
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
 #: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets.

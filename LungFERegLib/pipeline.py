@@ -141,8 +141,8 @@ STAGES = ["masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "
 FIT_DIRECT_MAX_DOFS = 60_000
 PRESSURE_FIELD_DIRECT_MAX_DOFS = 150_000
 #: With PARDISO's Cholesky (pardiso.py) the factor is 4-15x cheaper: it serves every fit up to
-#: 300 k dofs (about 600 k tets; on the 1 mm box 104 k dofs factor in 3.6 s, 517 k take 75 s and
-#: 9.3 GB, above the 8 GB bar, benchmarks/results/solver.md).
+#: 300 k dofs (about 600 k tets). On the 1 mm box (benchmarks/results/solver.md) 104 k free dofs
+#: factor in 3.6 s, 305 k in 24 s at 4.7 GB peak, 517 k in 71 s at 9.2 GB, above the 8 GB bar.
 PARDISO_FIT_DIRECT_MAX_DOFS = 300_000
 
 
