@@ -189,7 +189,7 @@ def fine_image(
     for sigma, count in zip(levels_mm, counts):
         fixed_image = smoothed(ee_ct, ee_geometry, sigma)
         moving_image = smoothed(ei_ct, ei_geometry, sigma)
-        reference = ndimage.map_coordinates(fixed_image, np.stack([k, j, i]), order=1) - AIR_HU
+        reference = fixed_image[k, j, i] - AIR_HU  # at the voxel centres themselves: no interpolation
         spread = max(float(np.std(reference)), 1.0)
         threshold = 2.0 * spread
         moving_gradients = index_gradients(moving_image)
