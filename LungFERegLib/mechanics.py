@@ -317,10 +317,10 @@ class LinearSolver:
         self.fixed_dofs = np.flatnonzero(fixed)
         self.free_dofs = np.flatnonzero(~fixed)
         n_free = self.free_dofs.size
+        direct = None if method == "amg" else _direct_backend(direct_backend, points is not None)
         if method == "auto":
             if direct_max_dofs is None:
-                pardiso_factor = _direct_backend(direct_backend, points is not None) == "pardiso"
-                direct_max_dofs = PARDISO_DIRECT_MAX_DOFS if pardiso_factor else DIRECT_MAX_DOFS
+                direct_max_dofs = PARDISO_DIRECT_MAX_DOFS if direct == "pardiso" else DIRECT_MAX_DOFS
             method = "direct" if n_free <= direct_max_dofs or points is None else "amg"
             if n_free > direct_max_dofs and points is None:
                 logger.warning("%d free dofs but no points given: using the slow direct solver; pass "
@@ -332,7 +332,7 @@ class LinearSolver:
         self.method = method
         #: "pardiso" (MKL Cholesky, when pypardiso is installed), "superlu-nd" (SuperLU in a
         #: nested-dissection order), "superlu-colamd" (no points given) or "amg".
-        self.backend = "amg" if method == "amg" else _direct_backend(direct_backend, points is not None)
+        self.backend = "amg" if method == "amg" else direct
         self.single_precision = bool(single_precision) and self.backend == "superlu-nd"
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
