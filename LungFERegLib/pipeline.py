@@ -175,10 +175,11 @@ def _mask_on_grid(mask: np.ndarray, geometry: ImageGeometry, target: ImageGeomet
     return (np.nan_to_num(values) > 0.5).reshape(target.array_shape)
 
 
-def _fine_step(method, options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, size,
+def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, size,
                length, ee_mask, ee_geometry, reference_geometry, ee_ct, ei_ct, ei_ct_geometry, progress):
-    """Run the selected fine step on top of the coarse fit; returns its FitResult."""
-    E = options.youngs_modulus_kpa
+    """Run ``options.fine`` (resolved, not "auto") on top of the coarse fit; returns its FitResult.
+    solver: the coarse fit's factor of K, whose method (direct or AMG) the image step also uses."""
+    E, method = options.youngs_modulus_kpa, options.fine
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
                                            spacing_mm=max(2.5 * size, 0.12 * length), progress=progress)
@@ -194,7 +195,7 @@ def _fine_step(method, options, mesh, boundary, surf, target, coarse, coarse_loa
         lung_on_ct = _mask_on_grid(ee_mask, ee_geometry, reference_geometry)
         return fine_image(stiffness, mesh, boundary.fixed_nodes, surf, target, coarse, ee_ct, reference_geometry,
                           ei_ct, ei_ct_geometry, lung_on_ct, E, size,
-                          method=_fit_solver_method(options.solver, mesh, method), progress=progress)
+                          method=solver.method, progress=progress)
     return coarse
 
 
@@ -292,7 +293,7 @@ def register(
     coarse_load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
 
     stages.start("fine_fit")
-    fine = _fine_step(options.fine, options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness,
+    fine = _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness,
                       size, length, ee_clean, ee_geometry, reference_geometry, ee_ct, ei_ct,
                       ei_ct_geometry or ei_geometry, stages.sub)
     u = fine.displacement
