@@ -47,7 +47,6 @@ import datetime
 import json
 import logging
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -60,6 +59,7 @@ from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from LungFERegLib import accuracy, distance, image_fit, mechanics, phantom, pipeline, resample  # noqa: E402,F401
 from LungFERegLib.geometry import TENSOR_COMPONENTS  # noqa: E402
@@ -67,6 +67,7 @@ from LungFERegLib.mesh import TetMesh  # noqa: E402
 from LungFERegLib.regions import DIAPHRAGM, MEDIASTINAL, REGION_NAMES, RIB_CAGE  # noqa: E402
 from LungFERegLib.strain import strain_measures  # noqa: E402
 from LungFERegLib.surfaces import vertex_normals  # noqa: E402
+import machine_info  # noqa: E402
 
 log = logging.getLogger("fine_methods")
 
@@ -709,13 +710,9 @@ def parse_cases(args: argparse.Namespace) -> list[tuple[int, str]]:
 
 
 def machine() -> str:
-    try:
-        model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-                     platform.processor())
-    except OSError:
-        model = platform.processor()
+    m = machine_info.machine()
     load = ", load average " + " ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else ""
-    return (f"{platform.platform()}, {model}, {os.cpu_count()} logical cores, Python {platform.python_version()}, "
+    return (f"{m['platform']}, {m['cpu']}, {m['cpu_count']} logical cores, Python {m['python']}, "
             f"numpy {np.__version__}, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}{load}")
 
 

@@ -24,7 +24,6 @@ import argparse
 import glob
 import json
 import os
-import platform
 import shlex
 import shutil
 import subprocess
@@ -37,10 +36,12 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
 from LungFERegLib.compare import agreement_statistics, run_compare  # noqa: E402
 from LungFERegLib.geometry import TENSOR_COMPONENTS  # noqa: E402
 from LungFERegLib.io import read_image, read_mask  # noqa: E402
+import machine_info  # noqa: E402
 from LungFERegLib.registration_fields import field_strain, read_displacement_field  # noqa: E402
 
 COMPONENTS = (*TENSOR_COMPONENTS, "J")
@@ -92,15 +93,8 @@ def build_niftyreg(venv: Path) -> Path | None:
 
 
 def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.platform()}, {model}, {os.cpu_count()} logical cores, Python {platform.python_version()}"
+    m = machine_info.machine()
+    return f"{m['platform']}, {m['cpu']}, {m['cpu_count']} logical cores, Python {m['python']}"
 
 
 def versus_truth(strain: dict, truth: dict, mask: np.ndarray) -> dict:
