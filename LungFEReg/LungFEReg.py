@@ -157,6 +157,7 @@ class LungFERegParameterNode:
     fineMethod: FineMethod = FineMethod.AUTO
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
+    hilumTranslate: bool = False
     outputPrefix: str = "LungFEReg"
     createStrainVolumes: bool = True
     createModels: bool = True
@@ -466,6 +467,7 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             fine=p.fineMethod.value,
             solver=p.solver.value,
             green_lagrange=p.greenLagrange,
+            hilum="translate" if p.hilumTranslate else "fixed",
         )
         return self.process(
             p.eeSegmentation, p.eeSegmentId, p.eiSegmentation, p.eiSegmentId, p.referenceVolume,

@@ -61,7 +61,7 @@ def _options_from(args: argparse.Namespace):
 
     return RegistrationOptions(mesh_size_mm=args.mesh_size, youngs_modulus_kpa=args.E, poisson_ratio=args.nu,
                                fine=args.fine, solver=args.solver, load_basis=args.load_basis,
-                               allow_inverted=args.allow_inverted).validated()
+                               allow_inverted=args.allow_inverted, hilum=args.hilum).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -174,7 +174,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    from .pipeline import FINE_METHODS
+    from .pipeline import FINE_METHODS, HILUM_MODES
 
     p.add_argument("--mesh-size", type=float, default=None, metavar="MM",
                    help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets)")
@@ -190,6 +190,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",
                    help="coarse load patterns: per-lung regional pressures (default) or the paper's two")
+    p.add_argument("--hilum", choices=HILUM_MODES, default="fixed",
+                   help="fixed: the airway/hilum region does not move (default); translate: each lung may "
+                        "also shift rigidly, fitted with the loads (scans whose airways are not at the same "
+                        "place, e.g. pre-aligned per phase)")
     p.add_argument("--allow-inverted", action="store_true",
                    help="keep a result with inverted elements instead of failing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -275,11 +275,13 @@ def fit_magnitudes(
     max_iterations: int = 30,
     tolerance_mm: float = 1e-3,
     progress: Progress | None = None,
+    regularised: np.ndarray | None = None,
 ) -> FitResult:
     """Gauss–Newton on the symmetric point-to-plane mismatch for u = u0 + U a.
 
     base_displacement: (n, 3) mm. unit_displacements: (n, 3, k) mm per kPa. Bounds (k,) in kPa.
-    regularisation: Tikhonov weight on a, relative to the mean diagonal of J^T J.
+    regularisation: Tikhonov weight on a, relative to the mean diagonal of J^T J, on the columns
+    where ``regularised`` (k,) bool is True (default: all).
     Stops when the largest change of a surface displacement is below tolerance_mm, or when the
     residual has not improved over two iterations (the correspondences then only cycle).
     """
@@ -297,9 +299,11 @@ def fit_magnitudes(
         rhs = jac @ a - res
         lhs = jac
         if regularisation > 0:
-            lam = np.sqrt(regularisation * np.mean(np.sum(jac**2, axis=0)))
-            lhs = np.vstack([jac, lam * np.eye(k)])
-            rhs = np.concatenate([rhs, np.zeros(k)])
+            penalised = np.ones(k, bool) if regularised is None else np.asarray(regularised, bool)
+            lam = np.sqrt(regularisation * np.mean(np.sum(jac[:, penalised] ** 2, axis=0)))
+            rows = np.eye(k)[penalised]
+            lhs = np.vstack([jac, lam * rows])
+            rhs = np.concatenate([rhs, np.zeros(len(rows))])
         a_new = lsq_linear(lhs, rhs, bounds=(lower, upper), method="bvls" if k <= 40 else "trf",
                            lsmr_tol="auto").x
         change = np.max(np.abs(sens @ (a_new - a))) if k else 0.0
@@ -314,6 +318,35 @@ def fit_magnitudes(
     return FitResult(u, dict(zip(names, map(float, a))), iterations, history[-1], history)
 
 
+def translation_modes(mesh: TetMesh) -> tuple[list[str], np.ndarray]:
+    """Rigid translations of each lung (mesh component c) as unit displacements (n, 3, 3c), named
+    "lung{c}/shift_{x,y,z}" (LPS axes, mm per mm).
+
+    Added to a fit, they let each lung, its hilum included, move as a whole while the loads fit
+    its deformation relative to the hilum. K holds rigid motions in its null space, so a shift
+    carries no stress and changes no strain. Use them when the fixed airways need not be at the
+    same place in both scans: breathing moves the carina by a centimetre or more, and data sets
+    that are pre-aligned per phase move it further."""
+    count, label = node_components(mesh.n_nodes, mesh.tets)
+    units = np.zeros((mesh.n_nodes, 3, 3 * count))
+    axes = np.arange(3)
+    units[np.arange(mesh.n_nodes)[:, None], axes, 3 * label[:, None] + axes] = 1.0
+    names = [f"lung{c}/shift_{axis}" for c in range(count) for axis in "xyz"]
+    return names, units
+
+
+def _split_shifts(result: FitResult, shift_names: list[str], earlier: dict | None = None) -> FitResult:
+    """Move the fitted shift magnitudes (mm) out of ``result.magnitudes`` (kPa) into
+    ``result.info["hilum_shift_mm"]`` = {lung: [x, y, z]}, added to ``earlier`` shifts."""
+    shifts = {name: result.magnitudes.pop(name) for name in shift_names}
+    total = {lung: list(values) for lung, values in (earlier or {}).items()}
+    for name, value in shifts.items():
+        lung, axis = name.split("/shift_")
+        total.setdefault(lung, [0.0, 0.0, 0.0])["xyz".index(axis)] += value
+    result.info["hilum_shift_mm"] = total
+    return result
+
+
 def unit_solutions(solver, patterns: list[LoadPattern], n_nodes: int) -> np.ndarray:
     """Displacements (n, 3, k) of each pattern at unit magnitude (one multi-RHS solve)."""
     loads = np.stack([p.load for p in patterns], axis=1)
@@ -322,14 +355,27 @@ def unit_solutions(solver, patterns: list[LoadPattern], n_nodes: int) -> np.ndar
 
 def fit_loads(solver, mesh: TetMesh, patterns: list[LoadPattern], surf: SurfaceNodes,
               target: TargetSurface, base_displacement: np.ndarray | None = None,
-              regularisation: float = 0.0, progress: Progress | None = None, **kwargs) -> FitResult:
-    """Solve each pattern once, then fit the magnitudes (see ``fit_magnitudes``)."""
+              regularisation: float = 0.0, shifts: bool = False, progress: Progress | None = None,
+              **kwargs) -> FitResult:
+    """Solve each pattern once, then fit the magnitudes (see ``fit_magnitudes``).
+    shifts: also fit a rigid translation of each lung (``translation_modes``), reported in
+    ``info["hilum_shift_mm"]``; otherwise the fixed region stays where it is in the EE scan."""
     base = np.zeros((mesh.n_nodes, 3)) if base_displacement is None else base_displacement
     units = unit_solutions(solver, patterns, mesh.n_nodes)
+    names = [p.name for p in patterns]
     lower = np.array([p.lower for p in patterns])
     upper = np.array([p.upper for p in patterns])
-    return fit_magnitudes(base, units, [p.name for p in patterns], lower, upper, surf, target,
-                          regularisation=regularisation, progress=progress, **kwargs)
+    shift_names: list[str] = []
+    if shifts:
+        shift_names, shift_units = translation_modes(mesh)
+        units = np.concatenate([units, shift_units], axis=2)
+        names += shift_names
+        lower = np.concatenate([lower, np.full(len(shift_names), -np.inf)])
+        upper = np.concatenate([upper, np.full(len(shift_names), np.inf)])
+    regularised = np.arange(len(names)) < len(patterns)
+    result = fit_magnitudes(base, units, names, lower, upper, surf, target, regularisation=regularisation,
+                            regularised=regularised, progress=progress, **kwargs)
+    return _split_shifts(result, shift_names) if shifts else result
 
 
 # --------------------------------------------------------------------------- fine steps
@@ -343,22 +389,33 @@ def inverted_elements(mesh: TetMesh, displacement: np.ndarray) -> int:
 
 def fine_pressure_field(solver, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNodes,
                         target: TargetSurface, coarse: FitResult, spacing_mm: float,
-                        regularisation: float = 1e-3, progress: Progress | None = None) -> FitResult:
+                        regularisation: float = 1e-3, shifts: bool = False,
+                        progress: Progress | None = None) -> FitResult:
     """Smooth normal-traction field on top of the coarse solution (see module docstring). The
-    Tikhonov weight grows tenfold until no element is inverted (at most four times)."""
+    Tikhonov weight grows tenfold until no element is inverted (at most four times).
+    shifts: refit the lungs' rigid translations with the field (unregularised; see
+    ``translation_modes``), starting from the coarse fit's."""
     patterns = pressure_field_patterns(mesh, regions, spacing_mm)
     units = unit_solutions(solver, patterns, mesh.n_nodes)
     names = [p.name for p in patterns]
-    bounds = np.full(len(patterns), -np.inf), np.full(len(patterns), np.inf)
+    shift_names: list[str] = []
+    if shifts:
+        shift_names, shift_units = translation_modes(mesh)
+        units = np.concatenate([units, shift_units], axis=2)
+    bounds = np.full(len(names) + len(shift_names), -np.inf), np.full(len(names) + len(shift_names), np.inf)
+    regularised = np.arange(len(bounds[0])) < len(names)
     weight = regularisation
     for _ in range(5):
-        result = fit_magnitudes(coarse.displacement, units, names, *bounds, surf, target,
-                                regularisation=weight, max_iterations=15, progress=progress)
+        result = fit_magnitudes(coarse.displacement, units, names + shift_names, *bounds, surf, target,
+                                regularisation=weight, max_iterations=15, progress=progress,
+                                regularised=regularised)
         n_inverted = inverted_elements(mesh, result.displacement)
         if n_inverted == 0:
             break
         log.info("pressure field: %d inverted elements at regularisation %.1e, raising it", n_inverted, weight)
         weight *= 10.0
+    if shifts:
+        _split_shifts(result, shift_names, earlier=coarse.info.get("hilum_shift_mm"))
     result.info.update(n_basis=len(patterns), basis_spacing_mm=spacing_mm, regularisation=weight)
     values = np.array(list(result.magnitudes.values()))
     result.magnitudes = {"field_min_kPa": float(values.min()), "field_max_kPa": float(values.max()),
@@ -400,7 +457,7 @@ def fine_displacement(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: Sur
         correction = _smooth_on_surface(goal - x, surf.reference, smoothing_mm, node_lung[surf.nodes])
         prescribed = u.copy()
         prescribed[surf.nodes] += correction
-        prescribed[regions.fixed_nodes] = 0.0
+        prescribed[regions.fixed_nodes] = coarse.displacement[regions.fixed_nodes]  # 0 unless shifted
         u = solver.solve(np.zeros(3 * mesh.n_nodes), prescribed=prescribed.ravel()).reshape(-1, 3)
         history.append(surface_plane_rms(u, surf, target, tree))
     return FitResult(u, {}, iterations, history[-1], history, {"smoothing_mm": smoothing_mm})
@@ -440,13 +497,14 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
     tree = target.tree
     fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
     u = coarse.displacement.copy()
+    hilum = coarse.displacement.ravel()  # the fixed dofs keep the coarse values: 0 unless shifted
     history = [coarse.rms_residual_mm]
     stiffness = stiffness_kpa_per_mm
     for _ in range(iterations):
         for _ in range(5):  # softer springs while the correspondence would fold the mesh
             penalty, pull = surface_spring_system(u, surf, target, tree, mesh.n_nodes, spring=stiffness * surf.areas)
             solver = mechanics.make_solver(matrix + penalty, fixed_dofs, method=method, points=mesh.points)
-            trial = solver.solve(coarse_load + pull).reshape(-1, 3)
+            trial = solver.solve(coarse_load + pull, prescribed=hilum).reshape(-1, 3)
             if inverted_elements(mesh, trial) == 0:
                 break
             log.info("springs: inverted elements at %.3g kPa/mm, halving the spring stiffness", stiffness)

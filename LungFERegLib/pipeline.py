@@ -31,6 +31,10 @@ ProgressCallback = Callable[[float, str], None]
 #: pressure field gives the lowest landmark error and never inverts elements, where springs fit the
 #: surface closer but invert elements on copd2 (benchmarks/results/validate_real.md).
 FINE_METHODS = ("auto", "none", "displacement", "springs", "pressure-field", "image")
+#: "fixed": the airways/hilum region has u = 0 (the paper's). "translate": each lung, its hilum
+#: with it, may also translate rigidly, fitted with the loads (fitting.translation_modes); for scans
+#: whose airways are not at the same place, e.g. per-phase pre-aligned data sets.
+HILUM_MODES = ("fixed", "translate")
 
 
 class Cancelled(RuntimeError):
@@ -50,6 +54,7 @@ class RegistrationOptions:
     load_basis: str = "regional"  # coarse patterns: "regional" or the paper's two ("paper")
     smoothing_mm: float | None = None  # level-set smoothing of the masks; None: half the mesh size
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
+    hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -59,6 +64,8 @@ class RegistrationOptions:
             raise InputError(f"unknown fine method {self.fine!r}; choose one of {', '.join(FINE_METHODS)}")
         if self.solver not in ("auto", "direct", "amg"):
             raise InputError(f"unknown solver {self.solver!r}; choose auto, direct or amg")
+        if self.hilum not in HILUM_MODES:
+            raise InputError(f"unknown hilum mode {self.hilum!r}; choose {' or '.join(HILUM_MODES)}")
         if self.load_basis not in ("regional", "paper"):
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
@@ -182,7 +189,8 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     E, method = options.youngs_modulus_kpa, options.fine
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
-                                           spacing_mm=max(2.5 * size, 0.12 * length), progress=progress)
+                                           spacing_mm=max(2.5 * size, 0.12 * length),
+                                           shifts=options.hilum == "translate", progress=progress)
     if method == "springs":
         return fitting.fine_springs(stiffness, mesh, boundary, surf, target, coarse, coarse_load,
                                     stiffness_kpa_per_mm=E / size, method=options.solver)
@@ -289,7 +297,8 @@ def register(
 
     stages.start("coarse_fit")
     patterns = fitting.region_load_patterns(mesh, boundary, options.load_basis)
-    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target, progress=stages.sub)
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target, shifts=options.hilum == "translate",
+                               progress=stages.sub)
     coarse_load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
 
     stages.start("fine_fit")
@@ -332,7 +341,7 @@ def register(
         "units": {"length": "mm", "stress": "kPa", "strain": "1"},
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
-                    "smoothing_mm": smoothing},
+                    "smoothing_mm": smoothing, "hilum": options.hilum},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume},
         "mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets, **quality.as_dict(),
@@ -348,6 +357,7 @@ def register(
             "fine": fine.magnitudes if fine is not coarse else {},
             "fine_info": fine.info if fine is not coarse else {},
             "fine_rms_residual_mm": fine.rms_residual_mm,
+            "hilum_shift_mm": fine.info.get("hilum_shift_mm", coarse.info.get("hilum_shift_mm", {})),
         },
         "surface_error": errors,
         "strain": _grid_statistics(grid_strain, inside),

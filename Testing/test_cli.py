@@ -84,6 +84,14 @@ def test_every_run_option_has_help_with_units():
         assert action.help and len(action.help) > 10, name
     assert "mm" in options["mesh_size"].help and "kPa" in options["E"].help and "0.5" in options["nu"].help
     assert options["nu"].default == 0.3 and options["fine"].default == "auto"
+    assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate")
+
+
+def test_hilum_option_reaches_the_registration_options():
+    from LungFERegLib.cli import _options_from, build_parser
+
+    args = build_parser().parse_args(["run", "--ee", "a.nii", "--ei", "b.nii", "--out", "o", "--hilum", "translate"])
+    assert _options_from(args).hilum == "translate"
 
 
 def test_shared_checker_accepts_the_run_folder(run_dir, phantom_dir):

@@ -217,6 +217,32 @@ def test_affine_map_strain_is_exact_on_an_oblique_anisotropic_grid(cases):
     np.testing.assert_allclose(points["displacement"][inside], centres @ a.T + b, atol=1e-9)
 
 
+def test_hilum_translate_follows_scans_that_differ_by_a_translation(cases):
+    """The EI scan is the EE scan moved by t (the same mask, origin shifted, on the oblique grid):
+    with ``hilum="translate"`` each lung shifts by t and stays unstrained; with the hilum fixed
+    the fit can only deform the lung toward the moved surface."""
+    case = cases("oblique")
+    t = np.array([2.0, -3.0, 4.0])
+    g = case.geometry
+    moved = ImageGeometry(g.size, g.spacing, tuple(np.asarray(g.origin) + t), g.direction)
+    results = {hilum: pipeline.register(case.ee_mask, g, case.ee_mask, moved,
+                                        RegistrationOptions(mesh_size_mm=COARSE, fine="none", hilum=hilum),
+                                        fixed_mask=case.fixed_mask)
+               for hilum in ("fixed", "translate")}
+    shifted = results["translate"].summary
+    assert shifted["options"]["hilum"] == "translate"
+    assert set(shifted["loads"]["hilum_shift_mm"]) == {"lung0", "lung1"}
+    for value in shifted["loads"]["hilum_shift_mm"].values():
+        np.testing.assert_allclose(value, t, atol=0.25)
+    # the 2 mm mesh is a little smaller than the marching-cubes EI surface, hence not exactly 1
+    swelling = {hilum: r.summary["strain_elements"]["J"]["mean"] - 1.0 for hilum, r in results.items()}
+    assert abs(swelling["translate"]) < 0.02 and swelling["fixed"] > 5 * abs(swelling["translate"])
+    assert results["fixed"].summary["loads"]["hilum_shift_mm"] == {}
+    assert results["fixed"].summary["surface_error"]["mean_mm"] > 3 * shifted["surface_error"]["mean_mm"]
+    with pytest.raises(InputError, match="hilum"):
+        RegistrationOptions(hilum="free").validated()
+
+
 # --------------------------------------------------------------------------- 8. progress and cancel
 
 def test_progress_is_monotone_and_names_the_stages(runs):

@@ -215,3 +215,83 @@ def test_phantom_regions_follow_the_anatomy():
     assert np.mean(np.isin(lab[outward_x < -0.9], [regions.MEDIASTINAL, regions.FIXED])) > 0.9
     assert labelled.fixed_source == "mask"
     mechanics.check_anchored(mesh, labelled.fixed_nodes)
+
+
+# --------------------------------------------------------------------------- lung shifts (--hilum translate)
+
+def test_translation_modes_are_stress_free_unit_shifts_per_lung():
+    mesh = two_lungs()
+    names, units = fitting.translation_modes(mesh)
+    assert names == [f"lung{c}/shift_{a}" for c in (0, 1) for a in "xyz"]
+    assert units.shape == (mesh.n_nodes, 3, 6)
+    right = np.arange(mesh.n_nodes) < mesh.n_nodes // 2
+    np.testing.assert_array_equal(units[right, :, :3], np.broadcast_to(np.eye(3), (right.sum(), 3, 3)))
+    assert not units[right, :, 3:].any() and not units[~right, :, :3].any()
+    stiffness = mechanics.assemble_stiffness(mesh, 1.0, 0.3)
+    forces = stiffness @ units.reshape(3 * mesh.n_nodes, 6)
+    assert np.abs(forces).max() < 1e-9 * np.abs(stiffness).max()  # rigid: no stress, no strain
+
+
+def test_fit_recovers_loads_and_a_shift_of_each_lung():
+    """Two lungs inflated by known pressures and each moved by its own translation: with shifts
+    the fit finds both; without them the fixed hilum cannot follow and the residual stays large."""
+    mesh = two_lungs()
+    facets, _ = boundary_facets(mesh.tets)
+    labelled = regions.label_boundary(mesh, facets, 3.0)
+    solver = mechanics.make_solver(mechanics.assemble_stiffness(mesh, 1.0, 0.3),
+                                   mechanics.node_dofs(labelled.fixed_nodes), method="direct")
+    patterns = fitting.region_load_patterns(mesh, labelled)
+    truth = np.linspace(0.05, 0.2, len(patterns))
+    shifts = {"lung0": [1.5, -2.0, 3.0], "lung1": [-1.0, 0.5, 4.0]}
+    _, modes = fitting.translation_modes(mesh)
+    deformed = (mesh.points + fitting.unit_solutions(solver, patterns, mesh.n_nodes) @ truth
+                + modes @ np.concatenate(list(shifts.values())))
+    nodes = np.unique(facets)
+    target = fitting.target_surface(deformed[nodes], np.searchsorted(nodes, facets), max_edge_mm=1.5)
+    surf = fitting.surface_nodes(mesh, labelled)
+    shifted = fitting.fit_loads(solver, mesh, patterns, surf, target, shifts=True)
+    assert set(shifted.magnitudes) == {p.name for p in patterns}  # the shifts are not loads
+    np.testing.assert_allclose(list(shifted.magnitudes.values()), truth, atol=0.01)
+    for lung, value in shifts.items():
+        np.testing.assert_allclose(shifted.info["hilum_shift_mm"][lung], value, atol=0.3)  # surface 1.5 mm apart
+    np.testing.assert_allclose(shifted.displacement[labelled.fixed_nodes],
+                               deformed[labelled.fixed_nodes] - mesh.points[labelled.fixed_nodes], atol=0.3)
+    all_units = np.concatenate([fitting.unit_solutions(solver, patterns, mesh.n_nodes), modes], axis=2)[surf.nodes]
+    exact = np.concatenate([truth, *shifts.values()])
+    floor = fitting.linearised_mismatch(surf.reference + all_units @ exact, all_units, surf, target, target.tree)[2]
+    assert shifted.rms_residual_mm <= 1.02 * floor
+    pinned = fitting.fit_loads(solver, mesh, patterns, surf, target)
+    assert "hilum_shift_mm" not in pinned.info
+    assert pinned.rms_residual_mm > 2 * floor
+
+    # the pressure field refits the shifts on top of the coarse ones and reports their sum; its
+    # many local tractions can stand in for part of a shift, hence the looser tolerance
+    field = fitting.fine_pressure_field(solver, mesh, labelled, surf, target, shifted, spacing_mm=12.0,
+                                        shifts=True)
+    for lung, value in shifts.items():
+        np.testing.assert_allclose(field.info["hilum_shift_mm"][lung], value, atol=0.5)
+    assert field.rms_residual_mm <= 1.05 * shifted.rms_residual_mm
+
+
+@pytest.mark.parametrize("step", ["springs", "displacement"])
+def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case, step):
+    """The EI lung is the EE lung translated. Starting from that translation (the coarse fit with
+    shifts), springs and the prescribed-displacement step must keep the hilum there, and, since
+    nothing is left to fit, leave the lung rigid: no strain."""
+    mesh, facets, labelled, _, _ = fitted_case
+    t = np.array([2.0, -1.0, 3.0])
+    nodes = np.unique(facets)
+    target = fitting.target_surface(mesh.points[nodes] + t, np.searchsorted(nodes, facets), max_edge_mm=1.5)
+    surf = fitting.surface_nodes(mesh, labelled)
+    coarse = fitting.FitResult(np.broadcast_to(t, mesh.points.shape).copy(), {}, 1, 0.0,
+                               info={"hilum_shift_mm": {"lung0": list(t)}})
+    stiffness = mechanics.assemble_stiffness(mesh, 1.0, 0.3)
+    if step == "springs":
+        result = fitting.fine_springs(stiffness, mesh, labelled, surf, target, coarse, np.zeros(3 * mesh.n_nodes),
+                                      stiffness_kpa_per_mm=1.0 / 3.0)
+    else:
+        result = fitting.fine_displacement(stiffness, mesh, labelled, surf, target, coarse, smoothing_mm=6.0)
+    np.testing.assert_allclose(result.displacement[labelled.fixed_nodes], np.broadcast_to(t, (len(labelled.fixed_nodes), 3)),
+                               atol=1e-9)
+    gradient = mechanics.displacement_gradient(mesh, result.displacement)
+    assert np.abs(gradient).max() < 0.02
