@@ -97,6 +97,15 @@ def tre_statistics(mapped: np.ndarray, target: np.ndarray, subset: np.ndarray | 
             "p95_mm": float(np.percentile(d, 95)), "max_mm": float(d.max()), "n": int(d.size)}
 
 
+def landmark_affine_fit(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """X mapped by the affine map fitted to the landmark pairs themselves (least squares, LPS mm).
+    An oracle, not a method: it uses the answers. Its TRE is what any globally affine motion can
+    reach; the rest of the landmark motion is non-affine."""
+    design = np.column_stack([X, np.ones(len(X))])
+    coefficients, *_ = np.linalg.lstsq(design, Y, rcond=None)
+    return design @ coefficients
+
+
 def inside_mask(mask: np.ndarray, ijk: np.ndarray) -> np.ndarray:
     """Whether each continuous (i, j, k) index falls in a true voxel of a (k, j, i) mask."""
     idx = np.rint(ijk).astype(int)
@@ -109,7 +118,10 @@ def inside_mask(mask: np.ndarray, ijk: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- FE runs
 
 def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, reuse: bool) -> dict:
-    """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options."""
+    """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options.
+    fine: a fine method, with "+shift" appended for ``--hilum translate``."""
+    fine, shift = fine.removesuffix("+shift"), fine.endswith("+shift")
+    hilum = "translate" if shift else "fixed"
     record = out / "validation_run.json"
     if reuse and record.exists() and (out / "displacement.nii.gz").exists():
         COMMANDS.append(json.loads(record.read_text())["command"] + "   # reused")
@@ -119,8 +131,9 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         mask, geometry = read_mask(ee)
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
-    options = RegistrationOptions(mesh_size_mm=size, fine=fine).validated()
+    options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum).validated()
     command = (f"lungfereg run --ee {ee} --ei {ei} --out {out} --fine {fine}"
+               + (" --hilum translate" if shift else "")
                + (f" --mesh-size {size:.4f}" if size else "") + " --overwrite")
     COMMANDS.append(command)
     log(f"$ {command}")
@@ -312,7 +325,8 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         in_ee = inside_mask(ee_mask, exp_ijk)
         identity = tre_statistics(X, Y)
         case["landmarks"] = {"n": len(X), "inside_ee_mask": int(in_ee.sum()), "identity": identity,
-                             "identity_readme_mm": IDENTITY_TRE_README_MM[number]}
+                             "identity_readme_mm": IDENTITY_TRE_README_MM[number],
+                             "affine_oracle": tre_statistics(landmark_affine_fit(X, Y), Y)}
         log(f"{name}: identity TRE {identity['mean_mm']:.2f} mm (README {IDENTITY_TRE_README_MM[number]}), "
             f"{in_ee.sum()}/{len(X)} landmarks inside the EE mask")
     variants = [(fine, None) for fine in args.fine]
@@ -423,6 +437,10 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
         t = lm["identity"]
         L.append(f"| {name} | identity (README: {lm['identity_readme_mm']}) | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | "
                  f"{_f(t['median_mm'])} | {_f(t['p95_mm'])} | {_f(t['max_mm'])} | |")
+        if "affine_oracle" in lm:
+            t = lm["affine_oracle"]
+            L.append(f"| {name} | affine fitted to the landmarks (oracle: uses the answers) | {_f(t['mean_mm'])} | "
+                     f"{_f(t['sd_mm'])} | {_f(t['median_mm'])} | {_f(t['p95_mm'])} | {_f(t['max_mm'])} | |")
         for label, run in case["runs"].items():
             if "tre" in run:
                 t = run["tre"]
