@@ -26,7 +26,8 @@ Gauss–Newton on u: each iteration linearises I_EI at the current positions (im
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
 (G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the
 mechanics: one factor per smoothing level (PARDISO's Cholesky, or a float32 SuperLU factor refined
-in float64), reused by the later iterations of that level, which only rebuild the right-hand side.
+in float64), reused by the later iterations of that level, which only rebuild the right-hand side;
+the matrix keeps its sparsity between levels, so PARDISO analyses it once.
 Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm).
 """
 
@@ -186,6 +187,7 @@ def fine_image(
     image_rms: list[float] = []
     total = sum(counts)
     step = 0
+    solver = None
     for sigma, count in zip(levels_mm, counts):
         fixed_image = smoothed(ee_ct, ee_geometry, sigma)
         moving_image = smoothed(ei_ct, ei_geometry, sigma)
@@ -209,7 +211,7 @@ def fine_image(
             return (np.mean(_huber(residual, threshold)) / spread**2 + 0.5 * elastic_weight * d @ (stiffness @ d)
                     + 0.5 * x @ (jumps @ x) + surface_weight * surface)
 
-        solver = None
+        factored = False  # one factorisation per level; later iterations reuse it (modified GN)
         state = image_residual(u)
         for _ in range(count):
             step += 1
@@ -222,11 +224,15 @@ def fine_image(
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
-            if solver is None:  # one factorisation per level: later iterations reuse it (modified GN)
+            if not factored:
                 system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
                           + surface_weight * spring_matrix).tocsr()
-                solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
-                                               single_precision=True)
+                if solver is None:
+                    solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
+                                                   single_precision=True)
+                else:  # same sparsity as the last level's: PARDISO keeps its symbolic analysis
+                    solver.refactor(system)
+                factored = True
             du = solver.solve(rhs).reshape(-1, 3)
             current = objective(u, residual, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing

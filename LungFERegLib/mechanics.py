@@ -294,7 +294,8 @@ class LinearSolver:
     1e-10; worth it when a factor serves few solves (the image step), not for hundreds of load cases.
     Attributes: ``method`` (resolved), ``backend`` (which factor or "amg"), ``setup_seconds``,
     ``last_iterations`` (CG iterations per column of the last AMG solve, empty for direct;
-    refinement steps of a single-precision solve).
+    refinement steps of a single-precision solve), ``reused_analysis`` (whether the last
+    ``refactor`` kept PARDISO's symbolic analysis).
     """
 
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
@@ -337,17 +338,39 @@ class LinearSolver:
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
+        self.reused_analysis = False  # set by refactor() with PARDISO
+        self._lu = None
+        self._points = points
+        self._set_up(A, fixed, progress)
+
+    def _set_up(self, A: sp.csr_matrix, fixed: np.ndarray, progress: Progress = None) -> None:
         self._A_ff = A[self.free_dofs][:, self.free_dofs].tocsr()
         self._A_fc = A[self.free_dofs][:, self.fixed_dofs].tocsr()
         start = time.perf_counter()
         if progress is not None:
-            progress(0.0, f"setting up {self.backend} solver ({n_free} free dofs)")
+            progress(0.0, f"setting up {self.backend} solver ({self.n_free} free dofs)")
         if self.backend == "pardiso":  # all cores: no thread limit
-            self._lu = pardiso.CholeskyFactor(self._A_ff)
+            if self._lu is not None:
+                self.reused_analysis = self._lu.refactor(self._A_ff)
+            else:
+                self._lu = pardiso.CholeskyFactor(self._A_ff)
         else:
-            self._setup_one_thread(A, fixed, points)
+            self._setup_one_thread(A, fixed, self._points)
         self.setup_seconds = time.perf_counter() - start
-        logger.info("%s solver (%s): %d free dofs, setup %.2f s", method, self.backend, n_free, self.setup_seconds)
+        logger.info("%s solver (%s): %d free dofs, setup %.2f s", self.method, self.backend, self.n_free,
+                    self.setup_seconds)
+
+    def refactor(self, A: sp.spmatrix) -> None:
+        """Replace the matrix by A (same size and fixed dofs, e.g. the next Gauss–Newton matrix) and
+        set the solver up for it. With PARDISO, a matrix of the same sparsity pattern keeps the
+        ordering and symbolic analysis (``pardiso.CholeskyFactor.refactor``; ``reused_analysis``
+        says whether it did); the other backends are set up anew."""
+        A = sp.csr_matrix(A)
+        if A.shape != (self.n_dofs, self.n_dofs):
+            raise InputError(f"refactor needs a ({self.n_dofs}, {self.n_dofs}) matrix, got {A.shape}")
+        fixed = np.zeros(self.n_dofs, dtype=bool)
+        fixed[self.fixed_dofs] = True
+        self._set_up(A, fixed)
 
     def _setup_one_thread(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray | None) -> None:
         """SuperLU or AMG setup with one BLAS thread (faster for their many small dense blocks)."""

@@ -12,7 +12,9 @@ Linux and Windows; elsewhere, or with the environment variable ``LUNGFEREG_DIREC
 from __future__ import annotations
 
 import functools
+import glob
 import os
+import sys
 import weakref
 
 import numpy as np
@@ -33,16 +35,34 @@ def available() -> bool:
 def _mkl_library() -> str | None:
     """Path of MKL's mkl_rt library, found once; None when pypardiso or MKL is missing.
 
-    pypardiso searches the whole environment for mkl_rt each time a solver is made (0.15 s);
-    PYPARDISO_MKL_RT, its documented override, tells it the path found here instead."""
+    pypardiso searches the whole environment for mkl_rt each time a solver is made (0.15-0.3 s);
+    PYPARDISO_MKL_RT, its documented override, tells it the path found here instead. The MKL
+    wheel puts the library straight into the environment's lib/ (Library/bin on Windows), so that
+    is looked at first, and pypardiso's own search runs only when it is not there."""
     try:
         from pypardiso import PyPardisoSolver
-
+    except ImportError:
+        return None
+    if "PYPARDISO_MKL_RT" not in os.environ:
+        for path in _wheel_locations():
+            os.environ["PYPARDISO_MKL_RT"] = path
+            try:
+                PyPardisoSolver(mtype=2)
+                return path
+            except OSError:
+                del os.environ["PYPARDISO_MKL_RT"]
+    try:
         path = PyPardisoSolver(mtype=2).libmkl._name  # raises ImportError when mkl_rt is missing
     except (ImportError, OSError):
         return None
     os.environ.setdefault("PYPARDISO_MKL_RT", path)
     return path
+
+
+def _wheel_locations() -> list[str]:
+    """Where the mkl wheel installs mkl_rt in this environment (shortest name first)."""
+    patterns = ("lib/libmkl_rt.so*", "lib/libmkl_rt*.dylib", "Library/bin/mkl_rt*.dll")
+    return sorted((path for pattern in patterns for path in glob.glob(os.path.join(sys.prefix, pattern))), key=len)
 
 
 class CholeskyFactor:
@@ -68,6 +88,33 @@ class CholeskyFactor:
         except PyPardisoError as error:
             raise RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
                                "check that every mesh component is anchored (mechanics.check_anchored)") from error
+
+    def refactor(self, A: sp.spmatrix) -> bool:
+        """Factor a new matrix A in place of the old one. When A has the same sparsity pattern (the
+        image step's Gauss–Newton matrix at its next smoothing level), PARDISO's METIS ordering and
+        symbolic analysis are kept and only the numerical factorisation runs (PARDISO phase 22:
+        about half the time of a fresh factor on the phantom's 39 k-dof system). Returns True when
+        the analysis was reused, False when A's pattern differs and it was factored afresh."""
+        from pypardiso.pardiso_wrapper import PyPardisoError
+
+        upper = sp.triu(sp.csr_matrix(A, dtype=np.float64), format="csr")
+        upper.sort_indices()
+        same = (upper.shape == self._upper.shape and np.array_equal(upper.indptr, self._upper.indptr)
+                and np.array_equal(upper.indices, self._upper.indices))
+        try:
+            if same:
+                self._solver.set_phase(22)
+                self._solver._call_pardiso(upper, np.zeros((upper.shape[0], 1)))
+                # what factorize() records, so that solve() knows this matrix is factored (phase 33)
+                self._solver.factorized_A = (self._solver._hash_csr_matrix(upper)
+                                             if upper.nnz > self._solver.size_limit_storage else upper.copy())
+            else:
+                self._solver.factorize(upper)
+        except PyPardisoError as error:
+            raise RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
+                               "check that every mesh component is anchored (mechanics.check_anchored)") from error
+        self._upper = upper
+        return same
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x with A x = b; b (n,) or (n, k) float64, x of the same shape."""

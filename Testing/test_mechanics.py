@@ -12,6 +12,7 @@ import re
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from LungFERegLib import mechanics as M
 from LungFERegLib import pardiso
@@ -361,6 +362,31 @@ def test_pardiso_cholesky_matches_superlu(mid_problem):
     assert np.linalg.norm(chol.solve(loads[:, 1], prescribed=prescribed) - expected[:, 1]) < 1e-10 * scale
     with pytest.raises(InputError, match="backend"):
         M.make_solver(K, fixed, method="direct", direct_backend="cholmod")
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "superlu"])
+def test_refactor_solves_the_new_matrix(mid_problem, backend):
+    """refactor() swaps in a new matrix: the same pattern with other values (PARDISO keeps its
+    analysis), then a wider pattern (analysed afresh); each time the answers are the new system's."""
+    if backend == "pardiso" and not pardiso.available():
+        pytest.skip("pypardiso (MKL) is not installed on this platform")
+    mesh, K, fixed_nodes, loads = mid_problem
+    fixed = M.node_dofs(fixed_nodes)
+    solver = M.make_solver(K, fixed, method="direct", points=mesh.points, direct_backend=backend)
+    stiffer = M.assemble_stiffness(mesh, 2.5, 0.4)  # same pattern, other values
+    n = K.shape[0]
+    far = np.arange(0, 30, 3)  # a few dofs i with dof i + n/2: nodes of distant elements
+    coupled = sp.csr_matrix((np.full(far.size, 1e-3), (far, far + n // 2)), shape=(n, n))
+    wider = stiffer + coupled + coupled.T  # entries K does not have
+    assert (wider != 0).sum() > (K != 0).sum()
+    for matrix, same_pattern in ((stiffer, True), (wider, False)):
+        solver.refactor(matrix)
+        if backend == "pardiso":
+            assert solver.reused_analysis == same_pattern
+        expected = M.make_solver(matrix, fixed, method="direct", direct_backend="superlu").solve(loads)
+        assert np.linalg.norm(solver.solve(loads) - expected) < 1e-10 * np.linalg.norm(expected)
+    with pytest.raises(InputError, match="refactor"):
+        solver.refactor(sp.eye(n + 3, format="csr"))
 
 
 def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
