@@ -21,7 +21,9 @@ log = logging.getLogger(__name__)
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 
 
-def _checked_mask(mask: np.ndarray, geometry: ImageGeometry, what: str = "mask") -> np.ndarray:
+def checked_mask(mask: np.ndarray, geometry: ImageGeometry, what: str = "mask") -> np.ndarray:
+    """The mask as a boolean (k, j, i) array; InputError when its shape does not match the
+    geometry or when it is empty."""
     mask = np.asarray(mask)
     if mask.ndim != 3 or tuple(mask.shape) != tuple(geometry.array_shape):
         raise InputError(
@@ -41,7 +43,7 @@ def _spacing_kji(geometry: ImageGeometry) -> np.ndarray:
 
 def mask_volume_mm3(mask: np.ndarray, geometry: ImageGeometry) -> float:
     """Volume of a boolean mask (k, j, i) in mm^3 (voxel count times voxel volume)."""
-    mask = _checked_mask(mask, geometry)
+    mask = checked_mask(mask, geometry)
     return float(np.count_nonzero(mask)) * geometry.voxel_volume_mm3
 
 
@@ -52,13 +54,46 @@ def superior_inferior_extent_mm(mask: np.ndarray, geometry: ImageGeometry) -> fl
     mask: boolean (k, j, i). Works for any direction matrix: each voxel spans
     sum_axis |dz/d index| mm in z around its centre.
     """
-    mask = _checked_mask(mask, geometry)
+    mask = checked_mask(mask, geometry)
     a = geometry.direction_matrix @ np.diag(geometry.spacing)  # columns: LPS step per i, j, k
     dz = a[2]  # z change per unit i, j, k
     # z of a voxel centre is linear in (i, j, k) (the origin cancels in the extent).
     k_idx, j_idx, i_idx = np.nonzero(mask)
     z = i_idx * dz[0] + j_idx * dz[1] + k_idx * dz[2]
     return float(z.max() - z.min() + np.abs(dz).sum())
+
+
+def block_factors(geometry: ImageGeometry, target_spacing_mm: float) -> tuple[int, int, int]:
+    """Integer block sizes (fi, fj, fk) that make the voxels at most ``target_spacing_mm`` wide
+    along each axis and never finer than they are: floor(target / spacing), at least 1."""
+    return tuple(max(1, int(np.floor(target_spacing_mm / s + 1e-9))) for s in geometry.spacing)
+
+
+def coarsened(mask: np.ndarray, geometry: ImageGeometry, factors: tuple[int, int, int]
+              ) -> tuple[np.ndarray, ImageGeometry]:
+    """A boolean mask (k, j, i) on a grid coarser by integer ``factors`` (fi, fj, fk): a coarse
+    voxel is set when at least half of its block is (the block's occupancy, so the volume is kept
+    on average). Blocks at the far border are padded with False. Returns (mask, geometry) with the
+    same direction, spacing * factors, and the origin at the centre of the first block (LPS mm).
+    factors (1, 1, 1) return the inputs themselves."""
+    mask = checked_mask(mask, geometry)
+    f = np.asarray(factors, dtype=int)
+    if np.any(f < 1):
+        raise InputError(f"block factors must be positive integers (got {tuple(factors)})")
+    if np.all(f == 1):
+        return mask, geometry
+    f_kji = f[::-1]
+    shape = -(-np.asarray(mask.shape) // f_kji)  # ceil
+    padded = np.zeros(tuple(shape * f_kji), dtype=np.uint8)
+    padded[tuple(slice(0, n) for n in mask.shape)] = mask
+    blocks = padded.reshape(shape[0], f_kji[0], shape[1], f_kji[1], shape[2], f_kji[2])
+    count = blocks.sum(axis=(1, 3, 5), dtype=np.int32)
+    coarse = 2 * count >= int(np.prod(f))
+    spacing = np.asarray(geometry.spacing, dtype=float)
+    origin = geometry.index_to_lps(0.5 * (f[None, :] - 1.0))[0]
+    coarse_geometry = ImageGeometry(tuple(int(n) for n in shape[::-1]), tuple(float(x) for x in spacing * f),
+                                    tuple(float(x) for x in origin), geometry.direction)
+    return coarse, coarse_geometry
 
 
 def clean_lung_mask(mask: np.ndarray, geometry: ImageGeometry,
@@ -71,7 +106,7 @@ def clean_lung_mask(mask: np.ndarray, geometry: ImageGeometry,
     with 3-D ``binary_fill_holes`` (background 6-connected). Returns (clean mask (k, j, i) bool,
     number of components kept). Raises InputError for an empty or mis-shaped mask.
     """
-    mask = _checked_mask(mask, geometry)
+    mask = checked_mask(mask, geometry)
     if not 0.0 <= min_component_fraction < 1.0:
         raise InputError(f"min_component_fraction must be in [0, 1) (got {min_component_fraction})")
     labels, n = ndimage.label(mask, structure=CONNECTIVITY_26)
@@ -132,7 +167,7 @@ def lung_level_set(mask: np.ndarray, geometry: ImageGeometry, smoothing_mm: floa
     4 * smoothing_mm + 4 voxels) because the field is only computed in the mask's bounding box
     plus that margin.
     """
-    mask = _checked_mask(mask, geometry)
+    mask = checked_mask(mask, geometry)
     if not np.isfinite(smoothing_mm) or smoothing_mm < 0:
         raise InputError(f"smoothing_mm must be >= 0 (got {smoothing_mm})")
     spacing = _spacing_kji(geometry)

@@ -81,8 +81,10 @@ class RegistrationResult:
     ee_mesh: the reference (EE) mesh. displacement: (n, 3) node displacement u, x_EI = X + u.
     facets: (f, 3) boundary triangles of ee_mesh; facet_regions: (f,) region codes (regions.py).
     element_strain: name -> (m,) per-tet values (xx..yz, J, e1..e3, E_xx..E_yz).
-    reference_geometry: output grid. grid_displacement: (k, j, i, 3) on it;
-    grid_strain: name -> (k, j, i) float32, 0 outside the lung; grid_lung_mask: (k, j, i) bool.
+    reference_geometry: output grid. grid_displacement: (k, j, i, 3) float32 on it, outside the
+    mesh the value of the nearest inside voxel; grid_strain: mapping name -> (k, j, i) float32, 0
+    outside the lung, each volume built when looked up (``resample.GriddedCellFields``: look a
+    volume up once and keep it); grid_lung_mask: (k, j, i) bool.
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
@@ -95,7 +97,7 @@ class RegistrationResult:
     element_strain: dict[str, np.ndarray]
     reference_geometry: ImageGeometry
     grid_displacement: np.ndarray
-    grid_strain: dict[str, np.ndarray]
+    grid_strain: resample.GriddedCellFields
     grid_lung_mask: np.ndarray
     ei_surface_points: np.ndarray
     ei_surface_triangles: np.ndarray
@@ -152,6 +154,11 @@ PRESSURE_FIELD_DIRECT_MAX_DOFS = 150_000
 #: factor in 3.6 s, 305 k in 24 s at 4.7 GB peak, 517 k in 71 s at 9.2 GB, above the 8 GB bar.
 PARDISO_FIT_DIRECT_MAX_DOFS = 300_000
 
+#: The geometry stages (mask cleaning, level set, meshing, EI surface) run on voxels no finer than
+#: needed: masks whose voxels are smaller than this fraction of the mesh size are coarsened by
+#: integer blocks (masks.coarsened). The level set is smoothed over half a mesh size anyway.
+WORKING_SPACING_FRACTION = 0.25
+
 
 def _fit_solver_method(requested: str, mesh: TetMesh, fine: str) -> str:
     if requested != "auto":
@@ -207,6 +214,28 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     return coarse
 
 
+def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry,
+                   mesh_size_mm: float | None):
+    """The EE and EI masks on the grids the geometry stages work on: each as given, or, when its
+    voxels are much finer than the mesh needs (a clinical CT grid: 0.7 mm voxels for 9 mm tets),
+    coarsened by integer blocks to at most ``WORKING_SPACING_FRACTION`` of the mesh size. Cleaning,
+    level set, meshing and the EI surface then cost what they cost on a 2 mm grid; the outputs
+    still use the reference grid. Grids that are fine enough (the phantom, the COPD masks) are
+    used unchanged. Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
+    ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
+    ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
+    size = mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
+    out = []
+    for name, mask, geometry in (("EE", ee_mask, ee_geometry), ("EI", ei_mask, ei_geometry)):
+        factors = masks.block_factors(geometry, WORKING_SPACING_FRACTION * size)
+        if factors != (1, 1, 1):
+            mask, geometry = masks.coarsened(mask, geometry, factors)
+            log.info("%s mask coarsened by %s to %s mm voxels for meshing and surfaces", name, factors,
+                     tuple(round(x, 3) for x in geometry.spacing))
+        out += [mask, geometry]
+    return tuple(out)
+
+
 def _element_statistics(element_strain: dict[str, np.ndarray], volumes: np.ndarray) -> dict:
     """Volume-weighted mean and SD over the tets of each strain component and J."""
     out = {}
@@ -216,9 +245,10 @@ def _element_statistics(element_strain: dict[str, np.ndarray], volumes: np.ndarr
     return out
 
 
-def _grid_statistics(grid_strain: dict[str, np.ndarray], inside: np.ndarray) -> dict:
-    return {name: {"mean": float(grid_strain[name][inside].mean()), "std": float(grid_strain[name][inside].std())}
-            for name in (*TENSOR_COMPONENTS, "J")}
+def _grid_statistics(grid_strain: resample.GriddedCellFields) -> dict:
+    """Mean and SD over the voxels inside the mesh of each strain component and J."""
+    values = {name: grid_strain.inside_values(name).astype(float) for name in (*TENSOR_COMPONENTS, "J")}
+    return {name: {"mean": float(v.mean()), "std": float(v.std())} for name, v in values.items()}
 
 
 def register(
@@ -259,8 +289,10 @@ def register(
     E, nu = options.youngs_modulus_kpa, options.poisson_ratio
 
     stages.start("masks")
-    ee_clean, ee_parts = masks.clean_lung_mask(np.asarray(ee_mask, bool), ee_geometry)
-    ei_clean, ei_parts = masks.clean_lung_mask(np.asarray(ei_mask, bool), ei_geometry)
+    ee_mask, ee_geometry, ei_mask, ei_geometry = _working_masks(ee_mask, ee_geometry, ei_mask, ei_geometry,
+                                                                options.mesh_size_mm)
+    ee_clean, ee_parts = masks.clean_lung_mask(ee_mask, ee_geometry)
+    ei_clean, ei_parts = masks.clean_lung_mask(ei_mask, ei_geometry)
     if ee_parts != ei_parts:
         log.warning("EE mask has %d lung component(s), EI mask %d", ee_parts, ei_parts)
     length = masks.superior_inferior_extent_mm(ee_clean, ee_geometry)
@@ -326,13 +358,15 @@ def register(
     node_distance = errors.pop("per_node_mm")
 
     stages.start("resampling")
-    inside, point_grid, cell_grid = resample.mesh_to_grid(
-        mesh, reference_geometry, {"displacement": u}, element_strain, cell_dtype=np.float32)
+    # float32 on the grid (what the files hold): a clinical CT grid has ~10^8 voxels; the strain
+    # volumes stay compact (resample.GriddedCellFields) and are built one at a time when used
+    inside, point_grid, grid_strain = resample.mesh_to_grid(
+        mesh, reference_geometry, {"displacement": u}, element_strain, cell_dtype=np.float32,
+        point_dtype=np.float32)
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")
-    grid_u = resample.fill_outside_nearest(point_grid["displacement"], inside, reference_geometry)
-    grid_strain = cell_grid  # 0 outside the mesh already (resample.mesh_to_grid)
+    grid_u = resample.fill_outside_nearest(point_grid.pop("displacement"), inside, reference_geometry)
     timings = stages.finish()
 
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
@@ -343,7 +377,8 @@ def register(
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
                     "smoothing_mm": smoothing, "hilum": options.hilum},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
-                  "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume},
+                  "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
+                  "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},
         "mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets, **quality.as_dict(),
                  "inverted_elements": n_inverted, "mesh_inverted_before_fit": quality.inverted_elements,
                  "predicted_volume_mm3": float(np.sum(element_strain["J"] * volumes))},
@@ -360,7 +395,7 @@ def register(
             "hilum_shift_mm": fine.info.get("hilum_shift_mm", coarse.info.get("hilum_shift_mm", {})),
         },
         "surface_error": errors,
-        "strain": _grid_statistics(grid_strain, inside),
+        "strain": _grid_statistics(grid_strain),
         "strain_elements": _element_statistics(element_strain, volumes),
         "timings_s": timings,
     }

@@ -23,6 +23,13 @@ def _slice(volume: np.ndarray, axis: int, index: int) -> np.ndarray:
     return np.take(volume, index, axis=axis)
 
 
+def _inside_values(result, name: str) -> np.ndarray:
+    """Values of a gridded strain field at the voxels inside the mesh, without building its volume
+    when the result keeps it compact (``resample.GriddedCellFields``)."""
+    grid = result.grid_strain
+    return grid.inside_values(name) if hasattr(grid, "inside_values") else grid[name][result.grid_lung_mask]
+
+
 def write_report(result, path: Path, extras: dict | None = None) -> Path:
     """Write a PNG report of a ``RegistrationResult``. extras: optional {"truth_strain": dict of
     (k, j, i) arrays, "mask": (k, j, i) voxels where the truth is defined, "accuracy": dict} from a
@@ -43,8 +50,9 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.05, top=0.93, wspace=0.35, hspace=0.3)
     fig.suptitle("LungFEReg report (strain in world LPS axes; slices through the lung centre)")
     for ax, name, cmap in zip(axes[0], ("zz", "xx", "yy", "J"), ("RdBu_r", "RdBu_r", "RdBu_r", "viridis")):
-        values = np.where(inside, result.grid_strain[name], np.nan)
-        image = _slice(values, coronal_axis, centre[coronal_axis])
+        index = centre[coronal_axis]
+        image = np.where(_slice(inside, coronal_axis, index), _slice(result.grid_strain[name], coronal_axis, index),
+                         np.nan)
         finite = image[np.isfinite(image)]
         if name == "J":
             vmin, vmax = (np.percentile(finite, [2, 98]) if finite.size else (0.5, 1.5))
@@ -57,9 +65,9 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
         ax.set_xticks([]); ax.set_yticks([])
 
     for name in ("xx", "yy", "zz", "xy", "xz", "yz"):
-        axes[1, 0].hist(result.grid_strain[name][inside], bins=60, histtype="step", label=f"ε_{name}")
+        axes[1, 0].hist(_inside_values(result, name), bins=60, histtype="step", label=f"ε_{name}")
     axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8)
-    axes[1, 1].hist(result.grid_strain["J"][inside], bins=60, color="tab:green")
+    axes[1, 1].hist(_inside_values(result, "J"), bins=60, color="tab:green")
     axes[1, 1].set_title("Jacobian J")
     axes[1, 2].hist(result.surface_distance_mm, bins=60, color="tab:red")
     err = result.summary["surface_error"]

@@ -11,6 +11,7 @@ then computed in numpy from that tet, so an affine field is reproduced to round-
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from typing import Callable
 
 import numpy as np
@@ -140,6 +141,36 @@ def locate_voxels(mesh: TetMesh, geometry: ImageGeometry) -> tuple[np.ndarray, n
     return tet_index, barycentric
 
 
+class GriddedCellFields(Mapping):
+    """Per-tet fields on a grid, kept compact: name -> (k, j, i) volume, built when asked for.
+
+    A clinical CT grid has about 10^8 voxels, so 17 strain volumes held at once would take 7 GB;
+    this mapping keeps the containing tet of each inside voxel instead and builds one volume per
+    lookup (0 outside the mesh, ``dtype``). ``inside_values(name)`` gives the values of the inside
+    voxels only, (v,) in the order of ``flat``, without building the volume. Read-only."""
+
+    def __init__(self, shape: tuple[int, int, int], flat: np.ndarray, tet_of_voxel: np.ndarray,
+                 fields: dict[str, np.ndarray], dtype: type = np.float64) -> None:
+        self.shape, self.flat, self.tet_of_voxel, self.dtype = tuple(shape), flat, tet_of_voxel, dtype
+        self._fields = {name: np.asarray(values) for name, values in fields.items()}
+
+    def inside_values(self, name: str) -> np.ndarray:
+        """(v,) or (v, c) values of field ``name`` at the inside voxels (flat order)."""
+        return self._fields[name][self.tet_of_voxel].astype(self.dtype, copy=False)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        values = self.inside_values(name)
+        grid = np.zeros(self.shape + values.shape[1:], dtype=self.dtype)
+        grid.reshape((-1,) + values.shape[1:])[self.flat] = values
+        return grid
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._fields)
+
+    def __len__(self) -> int:
+        return len(self._fields)
+
+
 def mesh_to_grid(
     mesh: TetMesh,
     geometry: ImageGeometry,
@@ -147,15 +178,17 @@ def mesh_to_grid(
     cell_fields: dict[str, np.ndarray] | None = None,
     progress: Callable[[float, str], None] | None = None,
     cell_dtype: type = np.float64,
-) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    point_dtype: type = np.float64,
+) -> tuple[np.ndarray, dict[str, np.ndarray], GriddedCellFields]:
     """Resample mesh fields onto the voxel centres of a grid.
 
     point_fields: name -> (n,) or (n, c) node values (e.g. displacement (n, 3) mm), interpolated
     linearly inside the containing tet (barycentric, exact for P1 fields).
     cell_fields: name -> (m,) or (m, c) per-tet values (e.g. strain), the containing tet's value.
-    progress: optional progress(fraction, message) callback. cell_dtype: dtype of the gridded
-    cell fields (float32 halves the memory of many full-grid strain volumes).
-    Returns (inside (k, j, i) bool, point fields (k, j, i[, c]) float64, cell fields (k, j, i[, c]));
+    progress: optional progress(fraction, message) callback. cell_dtype / point_dtype: dtypes of
+    the gridded fields (float32 halves their memory).
+    Returns (inside (k, j, i) bool, point fields name -> (k, j, i[, c]) arrays, cell fields as a
+    ``GriddedCellFields`` mapping name -> (k, j, i[, c]), each volume built when looked up);
     every gridded value is 0 outside the mesh.
     """
     report = progress or (lambda fraction, message: None)
@@ -176,17 +209,14 @@ def mesh_to_grid(
     inside.reshape(-1)[flat] = True
     nodes = mesh.tets[tid]  # (v, 4)
 
-    def scatter(values: np.ndarray, dtype: type = np.float64) -> np.ndarray:
-        grid = np.zeros(shape + values.shape[1:], dtype=dtype)
-        grid.reshape((-1,) + values.shape[1:])[flat] = values
-        return grid
-
     gridded_points = {}
     for name, values in point_fields.items():
         values = np.asarray(values, dtype=float)
         w = weights.reshape(weights.shape + (1,) * (values.ndim - 1))
-        gridded_points[name] = scatter((values[nodes] * w).sum(axis=1))
-    gridded_cells = {name: scatter(np.asarray(values)[tid], cell_dtype) for name, values in cell_fields.items()}
+        grid = np.zeros(shape + values.shape[1:], dtype=point_dtype)
+        grid.reshape((-1,) + values.shape[1:])[flat] = (values[nodes] * w).sum(axis=1)
+        gridded_points[name] = grid
+    gridded_cells = GriddedCellFields(shape, flat, tid, cell_fields, cell_dtype)
     report(1.0, f"resampling: {int(inside.sum())} voxels inside the mesh")
     return inside, gridded_points, gridded_cells
 

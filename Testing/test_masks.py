@@ -134,3 +134,31 @@ def test_level_set_treats_image_border_as_outside():
     # half a voxel from the image face (plus the small volume-matching shift)
     assert -0.8 < phi[0, 10, 10] < -0.4
     assert phi[10, 10, 10] < phi[0, 10, 10]
+
+
+def test_block_factors_never_refine_and_reach_the_target():
+    g = ImageGeometry((10, 10, 10), (0.7, 0.7, 2.5), (0.0, 0.0, 0.0), IDENTITY)
+    assert masks.block_factors(g, 2.1) == (3, 3, 1)
+    assert masks.block_factors(g, 0.5) == (1, 1, 1)
+
+
+@pytest.mark.parametrize("spacing,direction", [((0.5, 0.5, 0.5), FLIP_XY), ((0.4, 0.6, 0.5), OBLIQUE)])
+def test_coarsened_mask_keeps_volume_and_place(spacing, direction):
+    """Block occupancy keeps the sphere's volume and its world centroid (the coarse origin sits at
+    the centre of the first block, along the grid's own axes)."""
+    mask, g, _ = sphere_mask(9.0, spacing, direction)
+    factors = (3, 2, 4)
+    coarse, cg = masks.coarsened(mask, g, factors)
+    assert cg.direction == g.direction
+    np.testing.assert_allclose(cg.spacing, np.asarray(g.spacing) * factors)
+    assert coarse.shape == cg.array_shape and coarse.dtype == bool
+    assert masks.mask_volume_mm3(coarse, cg) == pytest.approx(masks.mask_volume_mm3(mask, g), rel=0.03)
+
+    def centroid(m, geometry):
+        return geometry.index_to_lps(np.argwhere(m)[:, ::-1].astype(float)).mean(axis=0)
+
+    assert np.linalg.norm(centroid(coarse, cg) - centroid(mask, g)) < 0.1 * max(cg.spacing)
+    same, sg = masks.coarsened(mask, g, (1, 1, 1))
+    assert same is mask and sg is g
+    with pytest.raises(InputError, match="block factors"):
+        masks.coarsened(mask, g, (0, 1, 1))

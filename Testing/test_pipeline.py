@@ -217,6 +217,36 @@ def test_affine_map_strain_is_exact_on_an_oblique_anisotropic_grid(cases):
     np.testing.assert_allclose(points["displacement"][inside], centres @ a.T + b, atol=1e-9)
 
 
+def test_a_much_finer_input_grid_gives_the_same_result(runs, cases):
+    """The phantom's masks split into 3 x 3 x 3 sub-voxels (0.2 mm, 27 times the voxels) are the
+    same lungs: register coarsens them for the geometry stages (to 0.4 mm, since the 2 mm mesh
+    needs no finer) and must give the answer of the 0.6 mm grid, on the same output grid."""
+    case = cases("lps")
+    g = case.geometry
+
+    def split(mask):
+        return np.repeat(np.repeat(np.repeat(mask, 3, axis=0), 3, axis=1), 3, axis=2)
+
+    fine = ImageGeometry(tuple(3 * n for n in g.size), tuple(s / 3 for s in g.spacing),
+                         tuple(g.index_to_lps(np.full((1, 3), -1.0 / 3.0))[0]), g.direction)
+    result = pipeline.register(split(case.ee_mask), fine, split(case.ei_mask), fine,
+                               RegistrationOptions(mesh_size_mm=COARSE, fine="none"),
+                               fixed_mask=case.fixed_mask, fixed_geometry=g, reference_geometry=g)
+    reference = runs("lps", COARSE, "none")
+    working = result.summary["masks"]["working_spacing_mm"]
+    np.testing.assert_allclose(working["ee"], 0.4)
+    np.testing.assert_allclose(working["ei"], 0.4)
+    np.testing.assert_allclose(reference.summary["masks"]["working_spacing_mm"]["ee"], g.spacing)  # kept
+    assert result.grid_strain["zz"].shape == reference.grid_strain["zz"].shape
+    assert result.ee_mesh.n_tets == pytest.approx(reference.ee_mesh.n_tets, rel=0.05)
+    for name in ("J", "zz"):
+        assert result.summary["strain"][name]["mean"] == pytest.approx(reference.summary["strain"][name]["mean"],
+                                                                       abs=0.01), name
+    assert result.summary["masks"]["volume_ratio"] == pytest.approx(reference.summary["masks"]["volume_ratio"],
+                                                                    rel=0.01)
+    assert result.summary["surface_error"]["mean_mm"] < 1.5 * reference.summary["surface_error"]["mean_mm"] + 0.05
+
+
 def test_hilum_translate_follows_scans_that_differ_by_a_translation(cases):
     """The EI scan is the EE scan moved by t (the same mask, origin shifted, on the oblique grid):
     with ``hilum="translate"`` each lung shifts by t and stays unstrained; with the hilum fixed

@@ -85,8 +85,15 @@ def test_locate_voxels_gives_containing_tet_and_valid_barycentrics():
     np.testing.assert_allclose(np.einsum("va,vad->vd", w, corners), geometry.voxel_centres_lps()[inside], atol=1e-9)
     # a per-tet field that differs between neighbours: each voxel gets its own tet's value
     ids = np.arange(mesh.n_tets, dtype=float)
-    _, _, cells = mesh_to_grid(mesh, geometry, cell_fields={"id": ids})
+    _, _, cells = mesh_to_grid(mesh, geometry, cell_fields={"id": ids, "pair": np.stack([ids, -ids], axis=1)},
+                               cell_dtype=np.float32)
     np.testing.assert_array_equal(cells["id"][inside], tet_index[inside])
+    # the compact mapping: volumes built on lookup, 0 outside, inside values without a volume
+    assert set(cells) == {"id", "pair"} and len(cells) == 2 and "id" in cells
+    assert cells["id"].dtype == np.float32 and cells["pair"].shape == inside.shape + (2,)
+    assert np.all(cells["id"][~inside] == 0) and np.all(cells["pair"][~inside] == 0)
+    np.testing.assert_array_equal(np.sort(cells.inside_values("id")), np.sort(cells["id"][inside]))
+    np.testing.assert_array_equal(cells["pair"][inside][:, 1], -cells["pair"][inside][:, 0])
 
 
 def test_mesh_outside_grid_gives_empty_inside():
