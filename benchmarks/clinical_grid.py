@@ -1,0 +1,138 @@
+"""The same lungs on a clinical CT grid: time and peak memory of ``lungfereg run`` versus voxel size.
+
+Masks from a clinical CT sit on its grid: 0.6-0.8 mm voxels, 10^8 of them. The DIR-Lab COPD
+masks of ../shared/data are stored at 1.75 x 1.25 x 1.75 mm; this script resamples one case (nearest
+neighbour, same frame, so the same lungs) to finer isotropic spacings and runs ``lungfereg run``
+(masks only, default mesh size, ``--fine`` as given) on each, one subprocess per run, recording the
+wall time, the peak resident memory of that subprocess and the stage timings of its summary.
+
+Usage: ``.venv/bin/python benchmarks/clinical_grid.py [--case 1] [--spacings 0.7,1.0] [--fine
+pressure-field] [--work DIR] [--reuse]``. Writes benchmarks/results/clinical_grid.md and .json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import SimpleITK as sitk
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+import machine_info  # noqa: E402
+
+STAGES = ("masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "fine_fit", "strain",
+          "surface_error", "resampling")
+
+
+def resampled_mask(source: Path, spacing_mm: float | None, target: Path) -> tuple[int, ...]:
+    """Write ``source`` resampled by nearest neighbour to isotropic ``spacing_mm`` (None: a copy)
+    on the same origin and direction; returns the new size (i, j, k)."""
+    image = sitk.ReadImage(str(source))
+    if spacing_mm is not None:
+        spacing = (spacing_mm,) * 3
+        size = [int(round(n * s / spacing_mm)) for n, s in zip(image.GetSize(), image.GetSpacing())]
+        image = sitk.Resample(image, size, sitk.Transform(), sitk.sitkNearestNeighbor, image.GetOrigin(), spacing,
+                              image.GetDirection(), 0, sitk.sitkUInt8)
+    sitk.WriteImage(image, str(target))
+    return tuple(image.GetSize())
+
+
+def timed_run(command: list[str]) -> tuple[float, float]:
+    """(wall s, peak RSS GB) of one subprocess; the peak is that child's own (it is the only
+    child running, and ru_maxrss of RUSAGE_CHILDREN is the largest child so far)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{shlex.join(command)} failed:\n{proc.stderr[-2000:]}")
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    if peak <= before:
+        print("warning: an earlier, larger child hides this run's peak memory", flush=True)
+    return wall, peak / 2**20
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data",
+                        help="folder with copd/ (default ../shared/data from the project root)")
+    parser.add_argument("--case", type=int, default=1, help="DIR-Lab COPD case number (1-3)")
+    parser.add_argument("--spacings", default="native,1.0,0.7",
+                        help="comma-separated isotropic voxel sizes in mm, 'native' for the stored grid; "
+                             "run from the coarsest so that each peak memory is its own")
+    parser.add_argument("--fine", default="pressure-field", help="--fine of lungfereg run")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/lungfereg-clinical-grid"), help="working folder")
+    parser.add_argument("--reuse", action="store_true", help="reuse resampled masks already in --work")
+    parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "clinical_grid.md")
+    args = parser.parse_args(argv)
+    source = args.data / "copd"
+    if not source.is_dir():
+        print(f"SKIP: {source} not found", flush=True)
+        return 0
+    args.work.mkdir(parents=True, exist_ok=True)
+    lungfereg = str(Path(sys.executable).parent / "lungfereg")
+    rows, commands = [], []
+    for label in [s.strip() for s in args.spacings.split(",") if s.strip()]:
+        spacing = None if label == "native" else float(label)
+        masks = {}
+        for phase, name in (("exp", "ee"), ("insp", "ei")):
+            target = args.work / f"{name}_{label}.nii.gz"
+            if not (args.reuse and target.exists()):
+                resampled_mask(source / f"case_{args.case:02d}_{phase}_mask.nii.gz", spacing, target)
+            masks[name] = target
+        size = sitk.ReadImage(str(masks["ee"])).GetSize()
+        out = args.work / f"run_{label}"
+        command = [lungfereg, "run", "--ee", str(masks["ee"]), "--ei", str(masks["ei"]), "--out", str(out),
+                   "--fine", args.fine, "--overwrite", "--quiet"]
+        commands.append(shlex.join(command))
+        print(f"$ {commands[-1]}", flush=True)
+        wall, peak = timed_run(command)
+        summary = json.loads((out / "summary.json").read_text())
+        rows.append({"spacing": label, "size": list(size), "voxels_millions": size[0] * size[1] * size[2] / 1e6,
+                     "wall_s": wall, "peak_gb": peak, "timings_s": summary["timings_s"],
+                     "tets": summary["mesh"]["tets"], "working_spacing_mm": summary["masks"]["working_spacing_mm"]["ee"],
+                     "hausdorff_percent": summary["surface_error"]["hausdorff_percent"],
+                     "J_mean": summary["strain"]["J"]["mean"]})
+        print(f"{label}: {size}, {wall:.1f} s, {peak:.2f} GB", flush=True)
+    write_report(args, rows, commands)
+    return 0
+
+
+def write_report(args, rows: list[dict], commands: list[str]) -> None:
+    m = machine_info.machine()
+    lines = [f"# COPD {args.case} masks on finer grids: `lungfereg run` time and memory", "",
+             f"Date: {datetime.datetime.now().isoformat(timespec='seconds')}. Machine: {m['platform']}, {m['cpu']}, "
+             f"{m['cpu_count']} logical cores, {m['memory_gb']} GB, Python {m['python']}.",
+             f"Command: `.venv/bin/python benchmarks/clinical_grid.py --case {args.case} --spacings {args.spacings} "
+             f"--fine {args.fine}`. One subprocess per run; peak = its maximum resident memory.", "",
+             "| grid (mm) | voxels | M voxels | working grid (mm) | tets | wall s | peak GB | HD % | J mean | "
+             + " | ".join(STAGES) + " | total |",
+             "|" + "---|" * (10 + len(STAGES))]
+    for r in rows:
+        t = r["timings_s"]
+        lines.append(f"| {r['spacing']} | {' × '.join(map(str, r['size']))} | {r['voxels_millions']:.1f} | "
+                     f"{' × '.join(f'{s:.2f}' for s in r['working_spacing_mm'])} | {r['tets']} | {r['wall_s']:.1f} | "
+                     f"{r['peak_gb']:.2f} | {r['hausdorff_percent']:.2f} | {r['J_mean']:.3f} | "
+                     + " | ".join(f"{t.get(s, 0):.1f}" for s in STAGES) + f" | {t['total']:.1f} |")
+    lines += ["", "`wall s` includes Python start-up and writing the output folder (17 strain volumes, the "
+              "displacement field and meshes on the input grid), which `total` (the library call) does not.",
+              "", "```", *commands, "```", ""]
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    args.report.write_text("\n".join(lines))
+    args.report.with_suffix(".json").write_text(json.dumps({"machine": m, "rows": rows, "commands": commands},
+                                                           indent=1))
+    print(f"report: {args.report}", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
