@@ -83,10 +83,50 @@ def sample_with_gradient(image: np.ndarray, geometry: ImageGeometry, points_lps:
     return value, d_index @ np.linalg.inv(a)  # dI/dx = dI/dijk  dijk/dx
 
 
+def crop_box(index_points: np.ndarray, shape_kji: tuple[int, int, int], pad: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Index box (lo, hi) in (k, j, i) order, hi exclusive, around continuous (k, j, i) points
+    (p, 3), widened by ``pad`` (3,) voxels and clipped to the image."""
+    lo = np.floor(index_points.min(axis=0)).astype(int) - pad
+    hi = np.ceil(index_points.max(axis=0)).astype(int) + pad + 1
+    return np.maximum(lo, 0), np.minimum(hi, np.asarray(shape_kji))
+
+
+def cropped(image: np.ndarray, geometry: ImageGeometry, lo: np.ndarray, hi: np.ndarray
+            ) -> tuple[np.ndarray, ImageGeometry]:
+    """The (k, j, i) sub-array image[lo:hi] and its geometry (same spacing and direction, origin
+    at voxel lo), so that world positions keep their meaning."""
+    sub = image[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    origin = geometry.index_to_lps(np.asarray(lo[::-1], dtype=float)[None])[0]
+    return sub, ImageGeometry(tuple(int(n) for n in (hi - lo)[::-1]), geometry.spacing, tuple(origin),
+                              geometry.direction)
+
+
+def _smoothing_pad(geometry: ImageGeometry, sigma_mm: float, extra_mm: float = 0.0) -> np.ndarray:
+    """Voxels (k, j, i) that a crop needs beyond the points it serves so that Gaussian smoothing
+    (scipy truncates at 4 sigma), central differences and trilinear lookups inside it equal those
+    of the whole image, plus ``extra_mm`` of room for the points to move."""
+    spacing = np.asarray(geometry.spacing, dtype=float)[::-1]
+    return np.ceil((4.0 * sigma_mm + extra_mm) / spacing).astype(int) + 3
+
+
 def interpolation_matrix(n_nodes: int, tets: np.ndarray, tet_of_voxel: np.ndarray, weights: np.ndarray) -> sp.csr_matrix:
     """Sparse (v, n) matrix of P1 shape functions: row v holds the barycentric weights of voxel v."""
     rows = np.repeat(np.arange(len(tet_of_voxel)), 4)
     return sp.csr_matrix((weights.ravel(), (rows, tets[tet_of_voxel].ravel())), shape=(len(tet_of_voxel), n_nodes))
+
+
+def _lung_depth(lung: np.ndarray, lung_geometry: ImageGeometry, flat: np.ndarray,
+                grid: ImageGeometry) -> np.ndarray:
+    """Depth below the lung boundary (mm, 0 outside) at the voxels ``flat`` of ``grid``: the
+    Euclidean distance transform of the lung mask (k, j, i) on its own grid, read at those voxels
+    (directly on the same grid, else trilinearly at their centres)."""
+    depth = ndimage.distance_transform_edt(np.asarray(lung, bool), sampling=lung_geometry.spacing[::-1])
+    if lung_geometry.same_grid(grid):
+        return depth.reshape(-1)[flat]
+    k, j, i = np.unravel_index(flat, grid.array_shape)
+    ijk = lung_geometry.lps_to_index(grid.index_to_lps(np.stack([i, j, k], axis=1)))
+    return ndimage.map_coordinates(depth, ijk[:, ::-1].T, order=1, mode="constant", cval=0.0)
 
 
 def _huber_weights(residual: np.ndarray, threshold: float) -> np.ndarray:
@@ -139,11 +179,18 @@ def fine_image(
     max_voxels: int = 250_000,
     method: str = "auto",
     progress: Progress | None = None,
+    ee_lung_geometry: ImageGeometry | None = None,
+    motion_margin_mm: float = 10.0,
 ) -> FitResult:
     """Gauss–Newton image registration of the EE mesh regularised by its FE stiffness (see module
     docstring), with Huber-weighted intensity residuals and a backtracking line search on the total
     objective. ee_ct / ei_ct: HU images (k, j, i) on their own LPS grids; ee_lung: EE lung mask
-    (k, j, i) on ee_geometry choosing the voxels of the image term. alpha, smoothness (gamma), beta:
+    (k, j, i) on ``ee_lung_geometry`` (default ee_geometry, the EE CT's grid; another grid, e.g.
+    the coarser one the masks were meshed on, is sampled at the CT voxels) choosing the voxels of
+    the image term. Both CTs are cropped to the part the fit reads (the lung voxels, and their
+    mapped positions plus ``motion_margin_mm``) before smoothing, so a clinical CT costs what its
+    lung costs; the crop changes no value the fit reads, as long as no voxel moves more than
+    ``motion_margin_mm`` beyond the coarse solution. alpha, smoothness (gamma), beta:
     weights of the elastic, gradient-jump and surface terms relative to the image term, chosen on
     the seed-0 phantom (gamma 30 beat 0, 1, 3, 10, 100; alpha 0.3 beat 1, and 0.1 was only 0.002
     better in RMS(J) while leaning less on the physics); the other phantoms are the held-out check
@@ -160,8 +207,7 @@ def fine_image(
     if len(counts) != len(levels_mm):
         raise ValueError(f"{len(counts)} iteration counts for {len(levels_mm)} smoothing levels {levels_mm}")
     flat, tet_of_voxel, weights = locate_inside(mesh, ee_geometry)
-    depth = ndimage.distance_transform_edt(np.asarray(ee_lung, bool), sampling=ee_geometry.spacing[::-1])
-    keep = depth.reshape(-1)[flat] > boundary_margin_mm
+    keep = _lung_depth(ee_lung, ee_lung_geometry or ee_geometry, flat, ee_geometry) > boundary_margin_mm
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]
     n_lung_voxels = int(flat.size)
     if flat.size > max_voxels:
@@ -174,6 +220,15 @@ def fine_image(
     shape_functions = interpolation_matrix(n, mesh.tets, tet_of_voxel, weights)
     k, j, i = np.unravel_index(flat, ee_geometry.array_shape)
     voxels = ee_geometry.index_to_lps(np.stack([i, j, k], axis=1))
+    # crop both CTs to what the fit reads: the lung voxels (EE) and where they map to (EI)
+    widest = max(levels_mm)
+    kji = np.stack([k, j, i], axis=1)
+    lo, hi = crop_box(kji, ee_ct.shape, _smoothing_pad(ee_geometry, widest))
+    ee_ct, ee_geometry = cropped(np.asarray(ee_ct), ee_geometry, lo, hi)
+    k, j, i = (kji - lo).T
+    mapped = ei_geometry.lps_to_index(voxels + shape_functions @ coarse.displacement)[:, ::-1]
+    lo, hi = crop_box(mapped, ei_ct.shape, _smoothing_pad(ei_geometry, widest, motion_margin_mm))
+    ei_ct, ei_geometry = cropped(np.asarray(ei_ct), ei_geometry, lo, hi)
     fixed_dofs = mechanics.node_dofs(fixed_nodes)
     volume = float(tet_signed_volumes(mesh.points, mesh.tets).sum())
     elastic_weight = alpha / (youngs_modulus_kpa * volume)
@@ -247,5 +302,6 @@ def fine_image(
         history.append(image_rms[-1])
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
             "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size),
-            "n_lung_voxels": n_lung_voxels}
+            "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),
+            "ei_ct_crop_size": list(ei_geometry.size)}
     return FitResult(u, {}, step, surface_plane_rms(u, surf, target, tree), history, info)

@@ -180,15 +180,6 @@ def _check_reference_covers_lung(reference: ImageGeometry, ee_mask: np.ndarray, 
                          "a reference image that covers the EE mask (same patient frame)")
 
 
-def _mask_on_grid(mask: np.ndarray, geometry: ImageGeometry, target: ImageGeometry) -> np.ndarray:
-    """A boolean mask (k, j, i) resampled by nearest voxel onto another grid (False outside)."""
-    if target.same_grid(geometry):
-        return mask
-    values = resample.sample_field(mask.astype(np.float32), geometry,
-                                   target.voxel_centres_lps().reshape(-1, 3), order=0)
-    return (np.nan_to_num(values) > 0.5).reshape(target.array_shape)
-
-
 def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, size,
                length, ee_mask, ee_geometry, reference_geometry, ee_ct, ei_ct, ei_ct_geometry, progress):
     """Run ``options.fine`` (resolved, not "auto") on top of the coarse fit; returns its FitResult.
@@ -207,10 +198,9 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     if method == "image":
         from .image_fit import fine_image
 
-        lung_on_ct = _mask_on_grid(ee_mask, ee_geometry, reference_geometry)
         return fine_image(stiffness, mesh, boundary.fixed_nodes, surf, target, coarse, ee_ct, reference_geometry,
-                          ei_ct, ei_ct_geometry, lung_on_ct, E, size,
-                          method=solver.method, progress=progress)
+                          ei_ct, ei_ct_geometry, ee_mask, E, size, method=solver.method, progress=progress,
+                          ee_lung_geometry=ee_geometry)
     return coarse
 
 

@@ -51,11 +51,27 @@ def _face_neighbours(tets: np.ndarray) -> np.ndarray:
     return neighbours.reshape(-1, 4)
 
 
-def _barycentric(corners: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Barycentric weights (v, 4) of points (v, 3) in tets with corners (v, 4, 3)."""
-    edges = np.transpose(corners[:, 1:] - corners[:, :1], (0, 2, 1))  # columns p1-p0, p2-p0, p3-p0
-    local = np.linalg.solve(edges, (points - corners[:, 0])[:, :, None])[:, :, 0]
-    return np.concatenate([1.0 - local.sum(axis=1, keepdims=True), local], axis=1)
+def _tet_frames(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per tet, its first corner (m, 3) and the inverse (m, 3, 3) of its edge matrix (columns
+    p1 - p0, p2 - p0, p3 - p0): computed once, so locating millions of voxels costs one small
+    matrix-vector product each."""
+    corners = points[tets]
+    edges = np.transpose(corners[:, 1:] - corners[:, :1], (0, 2, 1))
+    return corners[:, 0], np.linalg.inv(edges)
+
+
+def _barycentric(frames: tuple[np.ndarray, np.ndarray], tet: np.ndarray, points: np.ndarray,
+                 chunk: int = 1_000_000) -> np.ndarray:
+    """Barycentric weights (v, 4) of points (v, 3) in the tets ``tet`` (v,) (``_tet_frames``),
+    in chunks so that the gathered 3 x 3 inverses stay small."""
+    origin, inverse = frames
+    weights = np.empty((len(tet), 4))
+    for start in range(0, len(tet), chunk):
+        part = slice(start, start + chunk)
+        local = np.einsum("vij,vj->vi", inverse[tet[part]], points[part] - origin[tet[part]])
+        weights[part, 0] = 1.0 - local.sum(axis=1)
+        weights[part, 1:] = local
+    return weights
 
 
 def _check_mesh(mesh: TetMesh) -> None:
@@ -108,17 +124,17 @@ def locate_inside(mesh: TetMesh, geometry: ImageGeometry) -> tuple[np.ndarray, n
     # Exact barycentric coordinates in the tet VTK found. VTK accepts points up to 1e-3 outside a
     # tet (parametric), so walk points with a negative weight across the face opposite their most
     # negative weight: into the right neighbour, or out of the mesh at a boundary face.
-    weights = _barycentric(ijk_nodes[mesh.tets[tid]], ijk)
-    neighbours = None
+    frames = _tet_frames(ijk_nodes, mesh.tets)
+    weights = _barycentric(frames, tid, ijk)
+    loose = np.flatnonzero(weights.min(axis=1) < -BARYCENTRIC_TOLERANCE)  # only these are re-checked
+    neighbours = _face_neighbours(mesh.tets) if loose.size else None
     for _ in range(MAX_WALK_STEPS):
-        loose = np.flatnonzero((tid >= 0) & (weights.min(axis=1) < -BARYCENTRIC_TOLERANCE))
         if loose.size == 0:
             break
-        if neighbours is None:
-            neighbours = _face_neighbours(mesh.tets)
         tid[loose] = neighbours[tid[loose], np.argmin(weights[loose], axis=1)]
         moved = loose[tid[loose] >= 0]
-        weights[moved] = _barycentric(ijk_nodes[mesh.tets[tid[moved]]], ijk[moved])
+        weights[moved] = _barycentric(frames, tid[moved], ijk[moved])
+        loose = moved[weights[moved].min(axis=1) < -BARYCENTRIC_TOLERANCE]
     keep = tid >= 0
     flat = np.ravel_multi_index((ijk[keep, 2], ijk[keep, 1], ijk[keep, 0]), tuple(geometry.array_shape))
     return flat, tid[keep], weights[keep]

@@ -171,6 +171,24 @@ def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image
     assert rms_J < 0.03, rms_J
 
 
+def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):
+    """CTs that extend far beyond the lung (a clinical field of view; here 24 voxels of soft
+    tissue around the test CT) are cropped to what the fit reads before smoothing, so the fit is
+    the same as on the tight grid, and the crop is smaller than the grid."""
+    geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
+    pad = 24  # beyond the EI crop's 10 mm motion margin plus the smoothing support
+    big = ImageGeometry(tuple(n + 2 * pad for n in geometry.size), geometry.spacing,
+                        tuple(geometry.index_to_lps(np.full((1, 3), -float(pad)))[0]), geometry.direction)
+    result = pipeline.register(ee_mask, geometry, ei_mask, geometry, RegistrationOptions(mesh_size_mm=2.0, fine="image"),
+                               fixed_mask=fixed, fixed_geometry=geometry, reference_geometry=big,
+                               ee_ct=np.pad(ee_ct, pad, constant_values=40.0),
+                               ei_ct=np.pad(ei_ct, pad, constant_values=40.0), ei_ct_geometry=big)
+    np.testing.assert_allclose(result.displacement, image_run.displacement, atol=1e-5)
+    info = result.summary["loads"]["fine_info"]
+    for key in ("ee_ct_crop_size", "ei_ct_crop_size"):
+        assert all(c < n for c, n in zip(info[key], big.size)), (key, info[key], big.size)
+
+
 def test_iteration_counts_must_match_the_levels():
     from LungFERegLib.image_fit import fine_image
 
