@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 
 from LungFERegLib.compare import agreement_statistics, run_compare  # noqa: E402
 from LungFERegLib.geometry import TENSOR_COMPONENTS  # noqa: E402
-from LungFERegLib.io import read_image, read_mask  # noqa: E402
+from LungFERegLib.io import read_image, read_mask, write_image  # noqa: E402
 import machine_info  # noqa: E402
 from LungFERegLib.registration_fields import field_strain, read_displacement_field  # noqa: E402
 
@@ -105,6 +105,14 @@ def versus_truth(strain: dict, truth: dict, mask: np.ndarray) -> dict:
         rms = float(np.sqrt(np.mean((strain[c][mask] - truth[c][mask]) ** 2)))
         out[c] = {"pearson_r": s["pearson_r"], "rms_error": rms, "mean": s["reg_mean"], "truth_mean": s["fe_mean"]}
     return out
+
+
+def write_strain_maps(strain: dict, geometry, folder: Path) -> None:
+    """The registration's strain components and J as float32 NIfTI volumes (as ``lungfereg run``
+    writes its own), so that both sides of the timing end with strain maps on disk."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, values in strain.items():
+        write_image(folder / f"{name}.nii.gz", np.asarray(values, dtype=np.float32), geometry)
 
 
 def displacement_rms(u: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
@@ -185,11 +193,14 @@ def main(argv: list[str] | None = None) -> int:
         u, gu = read_displacement_field(cpp, reference_geometry=g)
         t_read = time.perf_counter() - t_read
         disp = work / f"disp_{n}.nii.gz"
-        run([bindir / "reg_transform", "-ref", ph / "ee_ct.nii.gz", "-disp", cpp, disp])
-        u_nr, _ = read_displacement_field(disp)
+        t_disp = run([bindir / "reg_transform", "-ref", ph / "ee_ct.nii.gz", "-disp", cpp, disp])
+        t_maps = time.perf_counter()  # what a user adds to get strain maps: the strain of the field, written
+        u_nr, g_nr = read_displacement_field(disp)
+        write_strain_maps(field_strain(u_nr, g_nr, ee_mask), g_nr, work / f"strain_{n}")
+        t_maps = time.perf_counter() - t_maps
         rows[label] = {"vs_truth": versus_truth(field_strain(u, gu, ee_mask), truth, ee_mask),
                        "disp_rms_mm": displacement_rms(u, truth_u, ee_mask), "time_s": t,
-                       "cpp_eval_s": t_read,
+                       "to_strain_maps_s": t + t_disp + t_maps, "cpp_eval_s": t_read,
                        "max_diff_vs_reg_transform_mm": float(np.abs(u - u_nr).max())}
         cpps[label] = cpp
         log(f"{label}: {t:.1f} s, r(zz) {rows[label]['vs_truth']['zz']['pearson_r']:.3f}, "
@@ -221,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
             both = fe_mask & ee_mask
             fe_u, _ = read_image(fe_out / "displacement.nii.gz")
             rows[fe_label] = {"vs_truth": versus_truth(fe, truth, both),
-                              "disp_rms_mm": displacement_rms(fe_u, truth_u, both), "time_s": t_fe}
+                              "disp_rms_mm": displacement_rms(fe_u, truth_u, both), "time_s": t_fe,
+                              "to_strain_maps_s": t_fe}
             if key == "fe_image":  # the paper's comparison table, for the best FE variant
                 for n, (label, cpp) in enumerate(cpps.items()):
                     t0 = time.perf_counter()
@@ -253,12 +265,15 @@ def write_report(path: Path, rows: dict, fe_vs_nr: dict, fe_note: str | None, bi
              f"{int(mask.sum())} EE lung voxels ({t_phantom:.1f} s to make). Statistics inside `ee_mask`, LPS axes.",
              "Registration strain: the `-cpp` grid evaluated by `LungFERegLib.registration_fields` on the EE grid, "
              "central differences. The first row is the floor: the true displacement through the same "
-             "finite-difference strain code.", "",
-             "| method | time (s) | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | r(J) | RMS(J − J_true) | RMS(ε_zz err) | displacement RMS (mm) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "finite-difference strain code.",
+             "Times: `time` is the registration alone (reg_f3d) or the whole `lungfereg run` (mesh, fits, "
+             "17 strain volumes, meshes, report); `to strain maps` adds, for reg_f3d, `reg_transform -disp` "
+             "and the strain of that field written as volumes, the least a user needs to compare strain maps.", "",
+             "| method | time (s) | to strain maps (s) | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | r(J) | RMS(J − J_true) | RMS(ε_zz err) | displacement RMS (mm) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, row in rows.items():
         v = row["vs_truth"]
-        lines.append(f"| {label} | {_fmt(row['time_s'], 1)} | " + " | ".join(_fmt(v[c]["pearson_r"]) for c in COMPONENTS)
+        lines.append(f"| {label} | {_fmt(row['time_s'], 1)} | {_fmt(row.get('to_strain_maps_s'), 1)} | " + " | ".join(_fmt(v[c]["pearson_r"]) for c in COMPONENTS)
                      + f" | {_fmt(v['J']['rms_error'])} | {_fmt(v['zz']['rms_error'])} | {_fmt(row['disp_rms_mm'])} |")
     lines += ["", "Mean strain inside the EE lung (truth → method):", ""]
     lines += ["| method | ε_xx | ε_yy | ε_zz | J |", "|---|---|---|---|---|"]
