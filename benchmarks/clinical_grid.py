@@ -6,8 +6,13 @@ neighbour, same frame, so the same lungs) to finer isotropic spacings and runs `
 (masks only, default mesh size, ``--fine`` as given) on each, one subprocess per run, recording the
 wall time, the peak resident memory of that subprocess and the stage timings of its summary.
 
-Usage: ``.venv/bin/python benchmarks/clinical_grid.py [--case 1] [--spacings 0.7,1.0] [--fine
-pressure-field] [--work DIR] [--reuse]``. Writes benchmarks/results/clinical_grid.md and .json.
+The image step reads CTs, and a clinical CT's field of view is far larger than the lung: the
+phantom's CT pair (``lungfereg phantom``, 67 x 49 x 94 voxels) padded with soft tissue to
+``--fov`` voxels is run with ``--ct``/``--ct-ei`` (the image step) the same way.
+
+Usage: ``.venv/bin/python benchmarks/clinical_grid.py [--case 1] [--spacings native,1.0,0.7] [--fine
+pressure-field] [--fov 367,349,294] [--work DIR] [--reuse]``. Writes
+benchmarks/results/clinical_grid.md and .json.
 """
 
 from __future__ import annotations
@@ -16,10 +21,10 @@ import argparse
 import datetime
 import json
 import os
-import resource
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,18 +53,18 @@ def resampled_mask(source: Path, spacing_mm: float | None, target: Path) -> tupl
 
 
 def timed_run(command: list[str]) -> tuple[float, float]:
-    """(wall s, peak RSS GB) of one subprocess; the peak is that child's own (it is the only
-    child running, and ru_maxrss of RUSAGE_CHILDREN is the largest child so far)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t0 = time.perf_counter()
-    proc = subprocess.run(command, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{shlex.join(command)} failed:\n{proc.stderr[-2000:]}")
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    if peak <= before:
-        print("warning: an earlier, larger child hides this run's peak memory", flush=True)
-    return wall, peak / 2**20
+    """(wall s, peak RSS GB) of one subprocess, its own peak (os.wait4 returns that child's
+    resource usage, not the largest of all children so far)."""
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"{shlex.join(command)} failed:\n{err.read().decode()[-2000:]}")
+    return wall, usage.ru_maxrss / 2**20
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated isotropic voxel sizes in mm, 'native' for the stored grid; "
                              "run from the coarsest so that each peak memory is its own")
     parser.add_argument("--fine", default="pressure-field", help="--fine of lungfereg run")
+    parser.add_argument("--fov", default="367,349,294",
+                        help="i,j,k size to pad the phantom CT pair to for the image-step run ('' to skip)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/lungfereg-clinical-grid"), help="working folder")
     parser.add_argument("--reuse", action="store_true", help="reuse resampled masks already in --work")
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "clinical_grid.md")
@@ -104,17 +111,49 @@ def main(argv: list[str] | None = None) -> int:
                      "hausdorff_percent": summary["surface_error"]["hausdorff_percent"],
                      "J_mean": summary["strain"]["J"]["mean"]})
         print(f"{label}: {size}, {wall:.1f} s, {peak:.2f} GB", flush=True)
-    write_report(args, rows, commands)
+    fov_rows = []
+    if args.fov:
+        fov_rows.append(phantom_fov_run(lungfereg, args, commands))
+    write_report(args, rows, commands, fov_rows)
     return 0
 
 
-def write_report(args, rows: list[dict], commands: list[str]) -> None:
+def phantom_fov_run(lungfereg: str, args, commands: list[str]) -> dict:
+    """The phantom's CT pair padded (40 HU) to the --fov size, run with the image step."""
+    ph = args.work / "phantom"
+    if not (args.reuse and (ph / "ee_ct.nii.gz").exists()):
+        subprocess.run([lungfereg, "phantom", str(ph), "--overwrite"], check=True, capture_output=True)
+    target = [int(n) for n in args.fov.split(",")]
+    cts = {}
+    for name in ("ee_ct", "ei_ct"):
+        image = sitk.ReadImage(str(ph / f"{name}.nii.gz"))
+        lower = [max(0, (t - n) // 2) for t, n in zip(target, image.GetSize())]
+        upper = [max(0, t - n - lo) for t, n, lo in zip(target, image.GetSize(), lower)]
+        cts[name] = args.work / f"{name}_fov.nii.gz"
+        sitk.WriteImage(sitk.ConstantPad(image, lower, upper, 40.0), str(cts[name]))
+    out = args.work / "run_phantom_fov"
+    command = [lungfereg, "run", "--ee", str(ph / "ee_mask.nii.gz"), "--ei", str(ph / "ei_mask.nii.gz"),
+               "--ct", str(cts["ee_ct"]), "--ct-ei", str(cts["ei_ct"]), "--fixed", str(ph / "fixed_mask.nii.gz"),
+               "--out", str(out), "--overwrite", "--quiet"]
+    commands.append(shlex.join(command))
+    print(f"$ {commands[-1]}", flush=True)
+    wall, peak = timed_run(command)
+    summary = json.loads((out / "summary.json").read_text())
+    size = sitk.ReadImage(str(cts["ee_ct"])).GetSize()
+    print(f"phantom in {size}: {wall:.1f} s, {peak:.2f} GB", flush=True)
+    return {"size": list(size), "voxels_millions": size[0] * size[1] * size[2] / 1e6, "wall_s": wall,
+            "peak_gb": peak, "timings_s": summary["timings_s"], "tets": summary["mesh"]["tets"],
+            "crop": summary["loads"]["fine_info"].get("ee_ct_crop_size"),
+            "hausdorff_percent": summary["surface_error"]["hausdorff_percent"]}
+
+
+def write_report(args, rows: list[dict], commands: list[str], fov_rows: list[dict]) -> None:
     m = machine_info.machine()
     lines = [f"# COPD {args.case} masks on finer grids: `lungfereg run` time and memory", "",
              f"Date: {datetime.datetime.now().isoformat(timespec='seconds')}. Machine: {m['platform']}, {m['cpu']}, "
              f"{m['cpu_count']} logical cores, {m['memory_gb']} GB, Python {m['python']}.",
              f"Command: `.venv/bin/python benchmarks/clinical_grid.py --case {args.case} --spacings {args.spacings} "
-             f"--fine {args.fine}`. One subprocess per run; peak = its maximum resident memory.", "",
+             f"--fine {args.fine} --fov {args.fov}`. One subprocess per run; peak = its maximum resident memory.", "",
              "| grid (mm) | voxels | M voxels | working grid (mm) | tets | wall s | peak GB | HD % | J mean | "
              + " | ".join(STAGES) + " | total |",
              "|" + "---|" * (10 + len(STAGES))]
@@ -125,8 +164,17 @@ def write_report(args, rows: list[dict], commands: list[str]) -> None:
                      f"{r['peak_gb']:.2f} | {r['hausdorff_percent']:.2f} | {r['J_mean']:.3f} | "
                      + " | ".join(f"{t.get(s, 0):.1f}" for s in STAGES) + f" | {t['total']:.1f} |")
     lines += ["", "`wall s` includes Python start-up and writing the output folder (17 strain volumes, the "
-              "displacement field and meshes on the input grid), which `total` (the library call) does not.",
-              "", "```", *commands, "```", ""]
+              "displacement field and meshes on the input grid), which `total` (the library call) does not."]
+    if fov_rows:
+        lines += ["", "The phantom's CT pair in a clinical field of view (padded with 40 HU), `--fine image`:", "",
+                  "| CT grid | M voxels | EE CT crop read by the fit | tets | wall s | peak GB | HD % | fine_fit | "
+                  "resampling | total |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in fov_rows:
+            t = r["timings_s"]
+            lines.append(f"| {' × '.join(map(str, r['size']))} | {r['voxels_millions']:.1f} | "
+                         f"{' × '.join(map(str, r['crop'] or []))} | {r['tets']} | {r['wall_s']:.1f} | {r['peak_gb']:.2f} | "
+                         f"{r['hausdorff_percent']:.2f} | {t['fine_fit']:.1f} | {t['resampling']:.1f} | {t['total']:.1f} |")
+    lines += ["", "```", *commands, "```", ""]
     args.report.parent.mkdir(parents=True, exist_ok=True)
     args.report.write_text("\n".join(lines))
     args.report.with_suffix(".json").write_text(json.dumps({"machine": m, "rows": rows, "commands": commands},
