@@ -227,6 +227,11 @@ def fine_image(
     ee_ct, ee_geometry = cropped(np.asarray(ee_ct), ee_geometry, lo, hi)
     k, j, i = (kji - lo).T
     mapped = ei_geometry.lps_to_index(voxels + shape_functions @ coarse.displacement)[:, ::-1]
+    inside_ei = np.all((mapped > -0.5) & (mapped < np.asarray(ei_ct.shape) - 0.5), axis=1).mean()
+    if inside_ei < 0.5:
+        raise InputError(f"only {100 * inside_ei:.0f} % of the EE lung voxels map into the EI CT after the "
+                         "coarse fit: check that --ct-ei covers the EI lung and is on the same patient frame "
+                         "as the masks")
     lo, hi = crop_box(mapped, ei_ct.shape, _smoothing_pad(ei_geometry, widest, motion_margin_mm))
     ei_ct, ei_geometry = cropped(np.asarray(ei_ct), ei_geometry, lo, hi)
     fixed_dofs = mechanics.node_dofs(fixed_nodes)

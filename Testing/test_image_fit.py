@@ -17,6 +17,7 @@ import pytest
 from LungFERegLib import mechanics as M
 from LungFERegLib import pipeline
 from LungFERegLib.geometry import ImageGeometry
+from LungFERegLib.io import InputError
 from LungFERegLib.mesh import interior_faces
 from LungFERegLib.pipeline import RegistrationOptions
 from LungFERegLib.strain import strain_measures
@@ -187,6 +188,16 @@ def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run)
     info = result.summary["loads"]["fine_info"]
     for key in ("ee_ct_crop_size", "ei_ct_crop_size"):
         assert all(c < n for c, n in zip(info[key], big.size)), (key, info[key], big.size)
+
+
+def test_an_ei_ct_that_misses_the_lung_is_an_input_error(affine_case):
+    geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
+    elsewhere = ImageGeometry(geometry.size, geometry.spacing, tuple(np.asarray(geometry.origin) + 300.0),
+                              geometry.direction)
+    with pytest.raises(InputError, match="--ct-ei covers the EI lung"):
+        pipeline.register(ee_mask, geometry, ei_mask, geometry, RegistrationOptions(mesh_size_mm=3.0, fine="image"),
+                          fixed_mask=fixed, fixed_geometry=geometry, ee_ct=ee_ct, ei_ct=ei_ct,
+                          ei_ct_geometry=elsewhere)
 
 
 def test_iteration_counts_must_match_the_levels():
