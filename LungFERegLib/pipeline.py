@@ -82,9 +82,10 @@ class RegistrationResult:
     facets: (f, 3) boundary triangles of ee_mesh; facet_regions: (f,) region codes (regions.py).
     element_strain: name -> (m,) per-tet values (xx..yz, J, e1..e3, E_xx..E_yz).
     reference_geometry: output grid. grid_displacement: (k, j, i, 3) float32 on it, outside the
-    mesh the value of the nearest inside voxel; grid_strain: mapping name -> (k, j, i) float32, 0
-    outside the lung, each volume built when looked up (``resample.GriddedCellFields``: look a
-    volume up once and keep it); grid_lung_mask: (k, j, i) bool.
+    mesh the value of the nearest inside voxel (edge values beyond FILL_MARGIN_MM around the
+    lung's box); grid_strain: mapping name -> (k, j, i) float32, 0 outside the lung, each volume
+    built when looked up (``resample.GriddedCellFields``: look a volume up once and keep it);
+    grid_lung_mask: (k, j, i) bool.
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
@@ -158,6 +159,9 @@ PARDISO_FIT_DIRECT_MAX_DOFS = 300_000
 #: needed: masks whose voxels are smaller than this fraction of the mesh size are coarsened by
 #: integer blocks (masks.coarsened). The level set is smoothed over half a mesh size anyway.
 WORKING_SPACING_FRACTION = 0.25
+#: The displacement outside the mesh is the nearest inside value up to this far beyond the lung's
+#: bounding box, and constant along the grid axes further out (resample.fill_outside_nearest).
+FILL_MARGIN_MM = 10.0
 
 
 def _fit_solver_method(requested: str, mesh: TetMesh, fine: str) -> str:
@@ -356,7 +360,10 @@ def register(
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")
-    grid_u = resample.fill_outside_nearest(point_grid.pop("displacement"), inside, reference_geometry)
+    # outside the mesh: the nearest inside value within 10 mm of the lung's box, edge values beyond
+    # (a CT field of view is mostly not lung; the exact transform there would cost seconds and GB)
+    grid_u = resample.fill_outside_nearest(point_grid.pop("displacement"), inside, reference_geometry,
+                                           box_margin=int(np.ceil(FILL_MARGIN_MM / min(reference_geometry.spacing))))
     timings = stages.finish()
 
     volumes = tet_signed_volumes(mesh.points, mesh.tets)

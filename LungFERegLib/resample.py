@@ -238,12 +238,17 @@ def mesh_to_grid(
 
 
 def fill_outside_nearest(values: np.ndarray, inside: np.ndarray,
-                         geometry: ImageGeometry | tuple[float, float, float] | None = None) -> np.ndarray:
+                         geometry: ImageGeometry | tuple[float, float, float] | None = None,
+                         box_margin: int | None = None) -> np.ndarray:
     """Give every outside voxel the value of the nearest inside voxel (Euclidean, in mm).
 
     values: (k, j, i) or (k, j, i, c); inside: (k, j, i) bool; geometry: the grid, or just its
     spacing (si, sj, sk) mm in ``ImageGeometry.spacing`` order (None: isotropic voxels).
     Inside voxels keep their values; among equidistant inside voxels one is picked arbitrarily.
+    box_margin: when given, the nearest inside voxel is found exactly only within the bounding box
+    of the inside voxels widened by this many voxels, and beyond it each voxel takes the value of
+    the box voxel nearest to it along the grid axes (edge padding): the distance transform then
+    covers the lung's box instead of a whole CT field of view.
     Returns a new array of the same shape.
     """
     values = np.asarray(values)
@@ -254,6 +259,14 @@ def fill_outside_nearest(values: np.ndarray, inside: np.ndarray,
         raise InputError("no inside voxels to fill from: the mesh does not overlap the output grid")
     spacing = geometry.spacing if isinstance(geometry, ImageGeometry) else geometry
     sampling = None if spacing is None else tuple(float(s) for s in spacing)[::-1]
+    if box_margin is not None:
+        occupied = [np.flatnonzero(inside.any(axis=tuple(a for a in range(3) if a != axis))) for axis in range(3)]
+        lo = [max(int(o[0]) - box_margin, 0) for o in occupied]
+        hi = [min(int(o[-1]) + 1 + box_margin, n) for o, n in zip(occupied, inside.shape)]
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        filled = fill_outside_nearest(values[box], inside[box], spacing)
+        pads = [(a, n - b) for a, b, n in zip(lo, hi, inside.shape)] + [(0, 0)] * (values.ndim - 3)
+        return np.pad(filled, pads, mode="edge")
     nearest = ndimage.distance_transform_edt(~inside, sampling=sampling, return_distances=False,
                                              return_indices=True)
     return values[nearest[0], nearest[1], nearest[2]]

@@ -170,6 +170,10 @@ def test_strain_images_are_zero_outside_the_lung_mask(run_dir):
 
 
 def test_lung_mask_is_the_ee_lung_and_displacement_outside_is_the_nearest_lung_value(run_dir, phantom_dir):
+    """Outside the lung, up to FILL_MARGIN_MM beyond its bounding box, the displacement is the value
+    of the nearest lung voxel; further out, that of the nearest voxel of the widened box."""
+    from LungFERegLib.pipeline import FILL_MARGIN_MM
+
     lung, geometry = io.read_image(run_dir[0] / "lung_mask.nii.gz")
     lung = lung.astype(bool)
     ee, _ = io.read_mask(phantom_dir / "ee_mask.nii.gz")
@@ -184,9 +188,20 @@ def test_lung_mask_is_the_ee_lung_and_displacement_outside_is_the_nearest_lung_v
     points = centres.reshape(-1, 3)[pick]
     distance, _ = tree.query(points)
     assert distance.max() > 5.0  # samples reach far from the lung
-    for point, d, value in zip(points, distance, u.reshape(-1, 3)[pick]):
+    margin = int(np.ceil(FILL_MARGIN_MM / min(geometry.spacing)))
+    occupied = np.argwhere(lung)
+    lo, hi = np.maximum(occupied.min(axis=0) - margin, 0), np.minimum(occupied.max(axis=0) + margin, lung.shape)
+    kji = np.stack(np.unravel_index(pick, lung.shape), axis=1)
+    beyond = 0
+    for point, d, value, index in zip(points, distance, u.reshape(-1, 3)[pick], kji):
+        clamped = np.clip(index, lo, hi)
+        if np.any(clamped != index):  # beyond the widened box: the value of its nearest box voxel
+            beyond += 1
+            np.testing.assert_array_equal(value, u[tuple(clamped)])
+            continue
         candidates = tree.query_ball_point(point, d + 1e-4)  # all equally near lung voxels (mm)
         assert np.any(np.all(np.abs(inside_u[candidates] - value) <= 1e-6, axis=1)), (point, d)
+    assert 0 < beyond < len(pick)  # both rules are exercised
 
 
 def test_meshes_match_the_summary(run_dir, summary):

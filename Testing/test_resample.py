@@ -129,6 +129,25 @@ def test_fill_outside_nearest_matches_brute_force(spacing):
     np.testing.assert_array_equal(scalar, filled[..., 0])
 
 
+def test_fill_outside_nearest_in_a_box_is_exact_inside_it_and_edge_padded_beyond():
+    rng = np.random.default_rng(6)
+    shape = (20, 24, 22)
+    inside = np.zeros(shape, dtype=bool)
+    inside[6:11, 8:14, 5:12] = rng.random((5, 6, 7)) < 0.3
+    values = rng.normal(size=shape + (3,))
+    spacing = (0.7, 0.9, 1.3)
+    exact = fill_outside_nearest(values, inside, spacing)
+    boxed = fill_outside_nearest(values, inside, spacing, box_margin=2)
+    box = (slice(4, 13), slice(6, 16), slice(3, 14))  # the inside's bounding box widened by 2
+    np.testing.assert_array_equal(boxed[box], fill_outside_nearest(values[box], inside[box], spacing))
+    np.testing.assert_array_equal(boxed[inside], values[inside])
+    np.testing.assert_array_equal(boxed[:4], np.broadcast_to(boxed[4:5], boxed[:4].shape))  # edge padding
+    np.testing.assert_array_equal(boxed[:, :, 14:], np.broadcast_to(boxed[:, :, 13:14], boxed[:, :, 14:].shape))
+    near = np.zeros(shape, dtype=bool)
+    near[box] = True
+    assert np.mean(boxed[near] == exact[near]) > 0.9  # within the box nearly every voxel finds the same source
+
+
 def test_fill_outside_nearest_needs_an_inside_voxel():
     with pytest.raises(InputError, match="no inside voxels"):
         fill_outside_nearest(np.zeros((3, 3, 3)), np.zeros((3, 3, 3), dtype=bool))
