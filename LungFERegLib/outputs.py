@@ -38,15 +38,20 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
 
     folder = Path(folder)
     geometry = result.reference_geometry
-    write_image(folder / "displacement.nii.gz", result.grid_displacement.astype(np.float32), geometry, is_vector=True)
+
+    def volume(name: str) -> np.ndarray:  # built now (GriddedCellFields), written, then freed
+        return result.grid_strain[name].astype(np.float32, copy=False)
+
+    write_image(folder / "displacement.nii.gz", result.grid_displacement.astype(np.float32, copy=False), geometry,
+                is_vector=True)
     for name in TENSOR_COMPONENTS:
-        write_image(folder / f"strain_{name}.nii.gz", result.grid_strain[name].astype(np.float32), geometry)
-    write_image(folder / "jacobian.nii.gz", result.grid_strain["J"].astype(np.float32), geometry)
+        write_image(folder / f"strain_{name}.nii.gz", volume(name), geometry)
+    write_image(folder / "jacobian.nii.gz", volume("J"), geometry)
     for name in ("e1", "e2", "e3"):
-        write_image(folder / f"principal_strain_{name[1]}.nii.gz", result.grid_strain[name].astype(np.float32), geometry)
+        write_image(folder / f"principal_strain_{name[1]}.nii.gz", volume(name), geometry)
     for name in (f"E_{c}" for c in TENSOR_COMPONENTS):
         if name in result.grid_strain:
-            write_image(folder / f"green_lagrange_{name[2:]}.nii.gz", result.grid_strain[name].astype(np.float32), geometry)
+            write_image(folder / f"green_lagrange_{name[2:]}.nii.gz", volume(name), geometry)
     write_image(folder / "lung_mask.nii.gz", result.grid_lung_mask.astype(np.uint8), geometry)
 
     mesh = result.ee_mesh

@@ -65,6 +65,10 @@ def _wheel_locations() -> list[str]:
     return sorted((path for pattern in patterns for path in glob.glob(os.path.join(sys.prefix, pattern))), key=len)
 
 
+#: The pypardiso internals ``CholeskyFactor.refactor`` needs to run PARDISO's phase 22 alone.
+_PHASE_22_INTERNALS = ("set_phase", "_call_pardiso", "_hash_csr_matrix", "size_limit_storage", "factorized_A")
+
+
 class CholeskyFactor:
     """PARDISO factor of a symmetric positive-definite A (n, n); ``solve(b)`` for b (n,) or (n, k).
 
@@ -101,6 +105,9 @@ class CholeskyFactor:
         upper.sort_indices()
         same = (upper.shape == self._upper.shape and np.array_equal(upper.indptr, self._upper.indptr)
                 and np.array_equal(upper.indices, self._upper.indices))
+        # pypardiso has no public call for phase 22; these are its (0.4) internals. Without them
+        # (another pypardiso) the matrix is factored afresh: slower, the same answers.
+        same = same and all(hasattr(self._solver, name) for name in _PHASE_22_INTERNALS)
         try:
             if same:
                 self._solver.set_phase(22)

@@ -389,6 +389,21 @@ def test_refactor_solves_the_new_matrix(mid_problem, backend):
         solver.refactor(sp.eye(n + 3, format="csr"))
 
 
+@pytest.mark.skipif(not pardiso.available(), reason="pypardiso (MKL) is not installed on this platform")
+def test_pardiso_refactor_without_the_internals_it_relies_on_factors_afresh(mid_problem, monkeypatch):
+    from pypardiso import PyPardisoSolver
+
+    mesh, K, fixed_nodes, loads = mid_problem
+    fixed = M.node_dofs(fixed_nodes)
+    solver = M.make_solver(K, fixed, method="direct", points=mesh.points)
+    monkeypatch.delattr(PyPardisoSolver, "_hash_csr_matrix")  # as if another pypardiso version
+    stiffer = M.assemble_stiffness(mesh, 2.5, 0.4)
+    solver.refactor(stiffer)
+    assert not solver.reused_analysis
+    expected = M.make_solver(stiffer, fixed, method="direct", direct_backend="superlu").solve(loads)
+    assert np.linalg.norm(solver.solve(loads) - expected) < 1e-10 * np.linalg.norm(expected)
+
+
 def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
     mesh, K, fixed_nodes, _ = mid_problem
     monkeypatch.setenv(pardiso.BACKEND_VARIABLE, "superlu")
