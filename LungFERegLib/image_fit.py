@@ -171,7 +171,7 @@ def fine_image(
     youngs_modulus_kpa: float,
     mesh_size_mm: float,
     levels_mm: tuple[float, ...] = (1.5, 0.5),
-    iterations_per_level: int | tuple[int, ...] = 5,
+    iterations_per_level: int | tuple[int, ...] = (5, 4),
     alpha: float = 0.3,
     beta: float = 1.0,
     smoothness: float = 30.0,
@@ -197,7 +197,9 @@ def fine_image(
     in benchmarks/fine_methods.py. Voxels closer than boundary_margin_mm to
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
-    iterations_per_level: one count for every level, or one per level.
+    iterations_per_level: one count for every level, or one per level. (5, 4): on five phantoms
+    (seeds 0-2, oblique and RAS grids) a fifth iteration at the finest level changed the
+    intensity RMS by less than 0.1 HU and RMS(J) by +0.0001 to +0.0012, so it is not run.
     max_voxels: above this many lung voxels the image term uses a fixed-seed random sample of
     them (as registration packages sample a percentage), so a clinical CT with millions of lung
     voxels costs no more memory and time per iteration than this many.

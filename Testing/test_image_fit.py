@@ -150,7 +150,7 @@ def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     intensity_rms = image.summary["loads"]["fine_info"]["image_rms_HU"]
     assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
     counts = image.summary["loads"]["fine_info"]["iterations_per_level"]
-    assert counts == [5, 5] and len(intensity_rms) == sum(counts)  # one entry per Gauss-Newton step
+    assert counts == [5, 4] and len(intensity_rms) == sum(counts)  # one entry per Gauss-Newton step
 
 
 def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image_run, monkeypatch):
