@@ -275,6 +275,10 @@ def register(
     """
     options = options.validated()
     reference_geometry = reference_geometry or ee_geometry
+    # the defaults are the grids the masks came on, not the working grids made from them below
+    fixed_geometry = fixed_geometry or ee_geometry
+    diaphragm_geometry = diaphragm_geometry or ee_geometry
+    ei_ct_geometry = ei_ct_geometry or ei_geometry
     if options.fine == "image" and (ee_ct is None or ei_ct is None):
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     if options.fine == "auto":
@@ -309,9 +313,9 @@ def register(
 
     stages.start("regions")
     boundary = regions.label_boundary(mesh, facets, size, fixed_mask=fixed_mask,
-                                      fixed_geometry=fixed_geometry or ee_geometry,
+                                      fixed_geometry=fixed_geometry,
                                       diaphragm_mask=diaphragm_mask,
-                                      diaphragm_geometry=diaphragm_geometry or ee_geometry)
+                                      diaphragm_geometry=diaphragm_geometry)
     mechanics.check_anchored(mesh, boundary.fixed_nodes)
     surf = fitting.surface_nodes(mesh, boundary)
 
@@ -330,7 +334,7 @@ def register(
     stages.start("fine_fit")
     fine = _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness,
                       size, length, ee_clean, ee_geometry, reference_geometry, ee_ct, ei_ct,
-                      ei_ct_geometry or ei_geometry, stages.sub)
+                      ei_ct_geometry, stages.sub)
     u = fine.displacement
 
     stages.start("strain")

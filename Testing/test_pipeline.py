@@ -229,9 +229,10 @@ def test_a_much_finer_input_grid_gives_the_same_result(runs, cases):
 
     fine = ImageGeometry(tuple(3 * n for n in g.size), tuple(s / 3 for s in g.spacing),
                          tuple(g.index_to_lps(np.full((1, 3), -1.0 / 3.0))[0]), g.direction)
+    # the hilum mask on the fine grid too, without its geometry: it defaults to the EE input grid
     result = pipeline.register(split(case.ee_mask), fine, split(case.ei_mask), fine,
                                RegistrationOptions(mesh_size_mm=COARSE, fine="none"),
-                               fixed_mask=case.fixed_mask, fixed_geometry=g, reference_geometry=g)
+                               fixed_mask=split(case.fixed_mask), reference_geometry=g)
     reference = runs("lps", COARSE, "none")
     working = result.summary["masks"]["working_spacing_mm"]
     np.testing.assert_allclose(working["ee"], 0.4)
