@@ -31,6 +31,8 @@ PROBE_TOLERANCE_INDEX = 1e-7
 BARYCENTRIC_TOLERANCE = 1e-9
 #: Steps of the face-neighbour walk that moves a point from a tet VTK accepted loosely to its own.
 MAX_WALK_STEPS = 16
+#: Voxels interpolated at a time in ``mesh_to_grid`` (a clinical grid has ~10^7 inside the lung).
+INTERPOLATION_CHUNK = 1_000_000
 
 
 def _face_neighbours(tets: np.ndarray) -> np.ndarray:
@@ -223,14 +225,14 @@ def mesh_to_grid(
     shape = tuple(geometry.array_shape)
     inside = np.zeros(shape, dtype=bool)
     inside.reshape(-1)[flat] = True
-    nodes = mesh.tets[tid]  # (v, 4)
-
     gridded_points = {}
     for name, values in point_fields.items():
         values = np.asarray(values, dtype=float)
-        w = weights.reshape(weights.shape + (1,) * (values.ndim - 1))
         grid = np.zeros(shape + values.shape[1:], dtype=point_dtype)
-        grid.reshape((-1,) + values.shape[1:])[flat] = (values[nodes] * w).sum(axis=1)
+        target = grid.reshape((-1,) + values.shape[1:])
+        for start in range(0, len(tid), INTERPOLATION_CHUNK):  # bounds the (v, 4, c) gather
+            part = slice(start, start + INTERPOLATION_CHUNK)
+            target[flat[part]] = np.einsum("va,va...->v...", weights[part], values[mesh.tets[tid[part]]])
         gridded_points[name] = grid
     gridded_cells = GriddedCellFields(shape, flat, tid, cell_fields, cell_dtype)
     report(1.0, f"resampling: {int(inside.sum())} voxels inside the mesh")

@@ -50,7 +50,10 @@ def analytic_inside(centres: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("name", list(GRIDS))
-def test_affine_field_and_cell_value_round_trip(name):
+def test_affine_field_and_cell_value_round_trip(name, monkeypatch):
+    from LungFERegLib import resample
+
+    monkeypatch.setattr(resample, "INTERPOLATION_CHUNK", 37)  # many chunks, a ragged last one
     mesh = box_mesh(BOX_LO, BOX_HI, (9, 8, 6))
     geometry = centred_grid(GRIDS[name])
     centres = geometry.voxel_centres_lps()
