@@ -199,7 +199,7 @@ def fine_image(
     compare parenchyma with chest wall; the surface term holds the boundary.
     iterations_per_level: one count for every level, or one per level. (5, 4): on five phantoms
     (seeds 0-2, oblique and RAS grids) a fifth iteration at the finest level changed the
-    intensity RMS by less than 0.1 HU and RMS(J) by +0.0001 to +0.0012, so it is not run.
+    intensity RMS by less than 0.1 HU and left RMS(J) equal or up to 0.0012 worse, so it is not run.
     max_voxels: above this many lung voxels the image term uses a fixed-seed random sample of
     them (as registration packages sample a percentage), so a clinical CT with millions of lung
     voxels costs no more memory and time per iteration than this many.

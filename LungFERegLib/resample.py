@@ -59,7 +59,11 @@ def _tet_frames(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.nd
     matrix-vector product each."""
     corners = points[tets]
     edges = np.transpose(corners[:, 1:] - corners[:, :1], (0, 2, 1))
-    return corners[:, 0], np.linalg.inv(edges)
+    volume = np.abs(np.linalg.det(edges))
+    solid = volume > 1e-12 * max(float(volume.max()), 1e-300)  # a flat tet holds no voxel centre
+    inverse = np.zeros_like(edges)
+    inverse[solid] = np.linalg.inv(edges[solid])
+    return corners[:, 0], inverse
 
 
 def _barycentric(frames: tuple[np.ndarray, np.ndarray], tet: np.ndarray, points: np.ndarray,

@@ -99,6 +99,21 @@ def test_locate_voxels_gives_containing_tet_and_valid_barycentrics():
     np.testing.assert_array_equal(cells["pair"][inside][:, 1], -cells["pair"][inside][:, 0])
 
 
+def test_a_flat_tet_in_the_mesh_does_not_break_the_lookup():
+    """A zero-volume tet (four nodes of one face plane) holds no voxel centre; the others are
+    located as before."""
+    mesh = box_mesh(BOX_LO, BOX_HI, (4, 4, 4))
+    flat_tet = np.array([[0, 1, 2, 2]])
+    with_flat = TetMesh(mesh.points, np.vstack([mesh.tets, flat_tet]))
+    geometry = centred_grid(GRIDS["flip_xy"])
+    inside, points, cells = mesh_to_grid(mesh, geometry, {"u": mesh.points}, {"id": np.arange(mesh.n_tets, dtype=float)})
+    inside2, points2, cells2 = mesh_to_grid(with_flat, geometry, {"u": mesh.points},
+                                            {"id": np.arange(with_flat.n_tets, dtype=float)})
+    np.testing.assert_array_equal(inside2, inside)
+    np.testing.assert_allclose(points2["u"], points["u"], atol=1e-9)
+    assert np.all(cells2["id"][inside2] < mesh.n_tets)
+
+
 def test_mesh_outside_grid_gives_empty_inside():
     mesh = box_mesh(BOX_LO + 500.0, BOX_HI + 500.0, (2, 2, 2))
     inside, point_grids, _ = mesh_to_grid(mesh, centred_grid(GRIDS["flip_xy"]), {"u": mesh.points})
