@@ -23,13 +23,6 @@ def _slice(volume: np.ndarray, axis: int, index: int) -> np.ndarray:
     return np.take(volume, index, axis=axis)
 
 
-def _inside_values(result, name: str) -> np.ndarray:
-    """Values of a gridded strain field at the voxels inside the mesh, without building its volume
-    when the result keeps it compact (``resample.GriddedCellFields``)."""
-    grid = result.grid_strain
-    return grid.inside_values(name) if hasattr(grid, "inside_values") else grid[name][result.grid_lung_mask]
-
-
 def write_report(result, path: Path, extras: dict | None = None) -> Path:
     """Write a PNG report of a ``RegistrationResult``. extras: optional {"truth_strain": dict of
     (k, j, i) arrays, "mask": (k, j, i) voxels where the truth is defined, "accuracy": dict} from a
@@ -65,9 +58,9 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
         ax.set_xticks([]); ax.set_yticks([])
 
     for name in ("xx", "yy", "zz", "xy", "xz", "yz"):
-        axes[1, 0].hist(_inside_values(result, name), bins=60, histtype="step", label=f"ε_{name}")
+        axes[1, 0].hist(result.grid_strain.inside_values(name), bins=60, histtype="step", label=f"ε_{name}")
     axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8)
-    axes[1, 1].hist(_inside_values(result, "J"), bins=60, color="tab:green")
+    axes[1, 1].hist(result.grid_strain.inside_values("J"), bins=60, color="tab:green")
     axes[1, 1].set_title("Jacobian J")
     axes[1, 2].hist(result.surface_distance_mm, bins=60, color="tab:red")
     err = result.summary["surface_error"]
