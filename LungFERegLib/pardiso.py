@@ -65,6 +65,18 @@ def _wheel_locations() -> list[str]:
     return sorted((path for pattern in patterns for path in glob.glob(os.path.join(sys.prefix, pattern))), key=len)
 
 
+def _upper_triangle(A: sp.spmatrix) -> sp.csr_matrix:
+    """The upper triangle of A as float64 CSR with sorted indices: what PARDISO reads (mtype 2)."""
+    upper = sp.triu(sp.csr_matrix(A, dtype=np.float64), format="csr")
+    upper.sort_indices()
+    return upper
+
+
+def _not_positive_definite(error: Exception) -> RuntimeError:
+    return RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
+                        "check that every mesh component is anchored (mechanics.check_anchored)")
+
+
 #: The pypardiso internals ``CholeskyFactor.refactor`` needs to run PARDISO's phase 22 alone.
 _PHASE_22_INTERNALS = ("set_phase", "_call_pardiso", "_hash_csr_matrix", "size_limit_storage", "factorized_A")
 
@@ -82,16 +94,14 @@ class CholeskyFactor:
         from pypardiso.pardiso_wrapper import PyPardisoError
 
         _mkl_library()
-        upper = sp.triu(sp.csr_matrix(A, dtype=np.float64), format="csr")
-        upper.sort_indices()
+        upper = _upper_triangle(A)
         self._upper = upper
         self._solver = PyPardisoSolver(mtype=2)
         weakref.finalize(self, self._solver.free_memory, True)
         try:
             self._solver.factorize(upper)
         except PyPardisoError as error:
-            raise RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
-                               "check that every mesh component is anchored (mechanics.check_anchored)") from error
+            raise _not_positive_definite(error) from error
 
     def refactor(self, A: sp.spmatrix) -> bool:
         """Factor a new matrix A in place of the old one. When A has the same sparsity pattern (the
@@ -101,8 +111,7 @@ class CholeskyFactor:
         the analysis was reused, False when A's pattern differs and it was factored afresh."""
         from pypardiso.pardiso_wrapper import PyPardisoError
 
-        upper = sp.triu(sp.csr_matrix(A, dtype=np.float64), format="csr")
-        upper.sort_indices()
+        upper = _upper_triangle(A)
         same = (upper.shape == self._upper.shape and np.array_equal(upper.indptr, self._upper.indptr)
                 and np.array_equal(upper.indices, self._upper.indices))
         # pypardiso has no public call for phase 22; these are its (0.4) internals. Without them
@@ -118,8 +127,7 @@ class CholeskyFactor:
             else:
                 self._solver.factorize(upper)
         except PyPardisoError as error:
-            raise RuntimeError(f"PARDISO could not factor the system ({error}): it is not positive definite; "
-                               "check that every mesh component is anchored (mechanics.check_anchored)") from error
+            raise _not_positive_definite(error) from error
         self._upper = upper
         return same
 
