@@ -361,7 +361,17 @@ def fit_loads(solver, mesh: TetMesh, patterns: list[LoadPattern], surf: SurfaceN
     shifts: also fit a rigid translation of each lung (``translation_modes``), reported in
     ``info["hilum_shift_mm"]``; otherwise the fixed region stays where it is in the EE scan."""
     base = np.zeros((mesh.n_nodes, 3)) if base_displacement is None else base_displacement
-    units = unit_solutions(solver, patterns, mesh.n_nodes)
+    columns = _fit_columns(mesh, patterns, unit_solutions(solver, patterns, mesh.n_nodes), shifts)
+    units, names, lower, upper, regularised, shift_names = columns
+    result = fit_magnitudes(base, units, names, lower, upper, surf, target, regularisation=regularisation,
+                            regularised=regularised, progress=progress, **kwargs)
+    return _split_shifts(result, shift_names) if shifts else result
+
+
+def _fit_columns(mesh: TetMesh, patterns: list[LoadPattern], units: np.ndarray, shifts: bool):
+    """The unknowns of a fit: the load patterns' unit displacements (n, 3, k), names and bounds,
+    with the lungs' rigid translations appended when ``shifts`` (unbounded, not regularised).
+    Returns (units, names, lower, upper, regularised (k',) bool, shift_names)."""
     names = [p.name for p in patterns]
     lower = np.array([p.lower for p in patterns])
     upper = np.array([p.upper for p in patterns])
@@ -369,13 +379,10 @@ def fit_loads(solver, mesh: TetMesh, patterns: list[LoadPattern], surf: SurfaceN
     if shifts:
         shift_names, shift_units = translation_modes(mesh)
         units = np.concatenate([units, shift_units], axis=2)
-        names += shift_names
         lower = np.concatenate([lower, np.full(len(shift_names), -np.inf)])
         upper = np.concatenate([upper, np.full(len(shift_names), np.inf)])
-    regularised = np.arange(len(names)) < len(patterns)
-    result = fit_magnitudes(base, units, names, lower, upper, surf, target, regularisation=regularisation,
-                            regularised=regularised, progress=progress, **kwargs)
-    return _split_shifts(result, shift_names) if shifts else result
+    regularised = np.arange(len(names) + len(shift_names)) < len(names)
+    return units, names + shift_names, lower, upper, regularised, shift_names
 
 
 # --------------------------------------------------------------------------- fine steps
@@ -396,17 +403,11 @@ def fine_pressure_field(solver, mesh: TetMesh, regions: BoundaryRegions, surf: S
     shifts: refit the lungs' rigid translations with the field (unregularised; see
     ``translation_modes``), starting from the coarse fit's."""
     patterns = pressure_field_patterns(mesh, regions, spacing_mm)
-    units = unit_solutions(solver, patterns, mesh.n_nodes)
-    names = [p.name for p in patterns]
-    shift_names: list[str] = []
-    if shifts:
-        shift_names, shift_units = translation_modes(mesh)
-        units = np.concatenate([units, shift_units], axis=2)
-    bounds = np.full(len(names) + len(shift_names), -np.inf), np.full(len(names) + len(shift_names), np.inf)
-    regularised = np.arange(len(bounds[0])) < len(names)
+    columns = _fit_columns(mesh, patterns, unit_solutions(solver, patterns, mesh.n_nodes), shifts)
+    units, names, lower, upper, regularised, shift_names = columns
     weight = regularisation
     for _ in range(5):
-        result = fit_magnitudes(coarse.displacement, units, names + shift_names, *bounds, surf, target,
+        result = fit_magnitudes(coarse.displacement, units, names, lower, upper, surf, target,
                                 regularisation=weight, max_iterations=15, progress=progress,
                                 regularised=regularised)
         n_inverted = inverted_elements(mesh, result.displacement)
