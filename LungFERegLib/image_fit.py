@@ -273,9 +273,8 @@ def fine_image(
             return (np.mean(_huber(residual, threshold)) / spread**2 + 0.5 * elastic_weight * d @ (stiffness @ d)
                     + 0.5 * x @ (jumps @ x) + surface_weight * surface)
 
-        factored = False  # one factorisation per level; later iterations reuse it (modified GN)
         state = image_residual(u)
-        for _ in range(count):
+        for iteration in range(count):
             step += 1
             residual, value, gradient, deformation = state
             image_rms.append(float(np.sqrt(np.mean(residual**2))))
@@ -286,7 +285,7 @@ def fine_image(
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
-            if not factored:
+            if iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
                 system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
                           + surface_weight * spring_matrix).tocsr()
                 if solver is None:
@@ -294,7 +293,6 @@ def fine_image(
                                                    single_precision=True)
                 else:  # same sparsity as the last level's: PARDISO keeps its symbolic analysis
                     solver.refactor(system)
-                factored = True
             du = solver.solve(rhs).reshape(-1, 3)
             current = objective(u, residual, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing
