@@ -39,18 +39,34 @@ def tet_signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
 
 
+def face_neighbours(tets: np.ndarray) -> np.ndarray:
+    """(m, 4) index of the tet across the face opposite each local node of tets (m, 4), -1 where
+    that face is on the boundary. Faces are matched by one int64 key per sorted face (a fast 1-D
+    sort; meshes of 2 M nodes or more fall back to numpy's row-wise unique)."""
+    faces = np.sort(tets[:, TET_FACES].reshape(-1, 3), axis=1).astype(np.int64)
+    n = int(faces.max()) + 1 if faces.size else 1
+    if n < 2_000_000:  # n^3 < 2^63
+        key = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
+    else:
+        key = np.unique(faces, axis=0, return_inverse=True)[1].ravel()
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])  # faces shared by two tets
+    first, second = order[pair], order[pair + 1]
+    neighbours = np.full(faces.shape[0], -1, dtype=np.int64)
+    neighbours[first] = second // 4
+    neighbours[second] = first // 4
+    return neighbours.reshape(-1, 4)
+
+
 def boundary_facets(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Boundary triangles of a tet mesh.
 
     Returns (facets (f, 3) node indices, outward-oriented for positive tets; owner (f,) index of
-    the tet each facet belongs to).
+    the tet each facet belongs to), in tet order and, within a tet, in local face order.
     """
-    faces = tets[:, TET_FACES].reshape(-1, 3)
-    owner = np.repeat(np.arange(tets.shape[0]), 4)
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    on_boundary = counts[inverse.ravel()] == 1
-    return faces[on_boundary], owner[on_boundary]
+    owner, local = np.nonzero(face_neighbours(tets) < 0)
+    return tets[owner[:, None], TET_FACES[local]], owner
 
 
 def node_components(n_nodes: int, tets: np.ndarray) -> tuple[int, np.ndarray]:

@@ -21,7 +21,7 @@ from vtkmodules.util import numpy_support
 from . import vtk_imports as vtk
 from .geometry import ImageGeometry
 from .io import InputError
-from .mesh import TET_FACES, TetMesh
+from .mesh import TetMesh, face_neighbours
 from .mesh_io import to_unstructured_grid
 
 #: Probe tolerance in voxel-index units for VTK's search (VTK's tet test itself accepts points up to
@@ -33,24 +33,6 @@ BARYCENTRIC_TOLERANCE = 1e-9
 MAX_WALK_STEPS = 16
 #: Voxels interpolated at a time in ``mesh_to_grid`` (a clinical grid has ~10^7 inside the lung).
 INTERPOLATION_CHUNK = 1_000_000
-
-
-def _face_neighbours(tets: np.ndarray) -> np.ndarray:
-    """(m, 4) index of the tet across the face opposite each local node, -1 on the boundary."""
-    faces = np.sort(tets[:, TET_FACES].reshape(-1, 3), axis=1).astype(np.int64)
-    n = int(faces.max()) + 1
-    if n < 2_000_000:  # one int64 key per face: a fast 1-D sort
-        key = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
-    else:
-        key = np.unique(faces, axis=0, return_inverse=True)[1].ravel()
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    pair = np.flatnonzero(sorted_key[1:] == sorted_key[:-1])  # faces shared by two tets
-    first, second = order[pair], order[pair + 1]
-    neighbours = np.full(faces.shape[0], -1, dtype=np.int64)
-    neighbours[first] = second // 4
-    neighbours[second] = first // 4
-    return neighbours.reshape(-1, 4)
 
 
 def _tet_frames(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -133,7 +115,7 @@ def locate_inside(mesh: TetMesh, geometry: ImageGeometry) -> tuple[np.ndarray, n
     frames = _tet_frames(ijk_nodes, mesh.tets)
     weights = _barycentric(frames, tid, ijk)
     loose = np.flatnonzero(weights.min(axis=1) < -BARYCENTRIC_TOLERANCE)  # only these are re-checked
-    neighbours = _face_neighbours(mesh.tets) if loose.size else None
+    neighbours = face_neighbours(mesh.tets) if loose.size else None
     for _ in range(MAX_WALK_STEPS):
         if loose.size == 0:
             break

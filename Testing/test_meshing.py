@@ -15,7 +15,9 @@ from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import (
     TetMesh,
+    TET_FACES,
     boundary_facets,
+    face_neighbours,
     facet_normals,
     tet_signed_volumes,
 )
@@ -49,6 +51,30 @@ def boundary_is_closed_manifold(tets: np.ndarray) -> bool:
     edges = np.sort(facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     return bool((counts == 2).all())
+
+
+def test_face_neighbours_and_boundary_facets_on_a_meshed_sphere():
+    mask, g = ellipsoid_mask((9.0, 9.0, 9.0), (1.0, 1.0, 1.0), IDENTITY)
+    mesh = meshing.mesh_mask(mask, g, size_mm=2.5)
+    tets = mesh.tets
+    neighbours = face_neighbours(tets)
+    faces = np.sort(tets[:, TET_FACES], axis=2)  # (m, 4, 3)
+    t, a = np.nonzero(neighbours >= 0)
+    s = neighbours[t, a]
+    # the neighbour holds the same face and points back
+    back = np.nonzero((faces[s] == faces[t, a][:, None, :]).all(axis=2))
+    assert back[0].size == t.size and np.array_equal(neighbours[s[back[0]], back[1]], t[back[0]])
+    # the boundary faces are exactly the faces that occur once
+    _, inverse, counts = np.unique(faces.reshape(-1, 3), axis=0, return_inverse=True, return_counts=True)
+    assert np.array_equal(counts[inverse.ravel()].reshape(-1, 4) == 1, neighbours < 0)
+    facets, owner = boundary_facets(tets)
+    assert facets.shape[0] == int((neighbours < 0).sum())
+    assert np.all(np.isin(facets, tets[owner]).reshape(-1, 3).all(axis=1))
+    # outward orientation: the divergence theorem gives sum(A n . c) = 3 V
+    normals, areas = facet_normals(mesh.points, facets)
+    centroids = mesh.points[facets].mean(axis=1)
+    flux = np.sum(areas * np.einsum("ij,ij->i", normals, centroids - CENTRE))
+    assert flux == pytest.approx(3.0 * tet_signed_volumes(mesh.points, tets).sum(), rel=1e-9)
 
 
 def check_quality_bars(mesh: TetMesh, phi, geometry, h, mask_volume, n_components, volume_rtol=0.01):
