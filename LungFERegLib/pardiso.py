@@ -11,6 +11,7 @@ Linux and Windows; elsewhere, or with the environment variable ``LUNGFEREG_DIREC
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import glob
 import os
@@ -35,23 +36,22 @@ def available() -> bool:
 def _mkl_library() -> str | None:
     """Path of MKL's mkl_rt library, found once; None when pypardiso or MKL is missing.
 
-    pypardiso searches the whole environment for mkl_rt each time a solver is made (0.15-0.3 s);
-    PYPARDISO_MKL_RT, its documented override, tells it the path found here instead. The MKL
-    wheel puts the library straight into the environment's lib/ (Library/bin on Windows), so that
-    is looked at first, and pypardiso's own search runs only when it is not there."""
-    try:
-        from pypardiso import PyPardisoSolver
-    except ImportError:
-        return None
+    pypardiso searches the whole environment for mkl_rt whenever a solver is made without
+    PYPARDISO_MKL_RT, its documented override, and importing it makes one (0.15-0.3 s each). The
+    MKL wheel puts the library straight into the environment's lib/ (Library/bin on Windows), so
+    that is looked at first and PYPARDISO_MKL_RT set before pypardiso is imported; pypardiso's own
+    search runs only when the library is not there."""
     if "PYPARDISO_MKL_RT" not in os.environ:
         for path in _wheel_locations():
-            os.environ["PYPARDISO_MKL_RT"] = path
             try:
-                PyPardisoSolver(mtype=2)
-                return path
+                ctypes.CDLL(path)
             except OSError:
-                del os.environ["PYPARDISO_MKL_RT"]
+                continue
+            os.environ["PYPARDISO_MKL_RT"] = path
+            break
     try:
+        from pypardiso import PyPardisoSolver
+
         path = PyPardisoSolver(mtype=2).libmkl._name  # raises ImportError when mkl_rt is missing
     except (ImportError, OSError):
         return None

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import itertools
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -402,6 +404,27 @@ def test_pardiso_refactor_without_the_internals_it_relies_on_factors_afresh(mid_
     assert not solver.reused_analysis
     expected = M.make_solver(stiffer, fixed, method="direct", direct_backend="superlu").solve(loads)
     assert np.linalg.norm(solver.solve(loads) - expected) < 1e-10 * np.linalg.norm(expected)
+
+
+@pytest.mark.skipif(not pardiso._wheel_locations(), reason="no MKL wheel library in this environment's lib/")
+def test_mkl_is_found_without_pypardisos_recursive_search():
+    """With the MKL wheel in the environment, PYPARDISO_MKL_RT is set before pypardiso is imported,
+    so pypardiso never walks the environment tree (0.15-0.3 s per solver made without it)."""
+    script = (
+        "import glob, os\n"
+        "os.environ.pop('PYPARDISO_MKL_RT', None)\n"
+        "plain = glob.glob\n"
+        "def guarded(pattern, *args, recursive=False, **kwargs):\n"
+        "    assert not recursive, 'recursive search for ' + pattern\n"
+        "    return plain(pattern, *args, recursive=recursive, **kwargs)\n"
+        "glob.glob = guarded\n"
+        "from LungFERegLib import pardiso\n"
+        "path = pardiso._mkl_library()\n"
+        "assert path and os.environ['PYPARDISO_MKL_RT'] == path, path\n"
+        "print(path)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() in pardiso._wheel_locations()
 
 
 def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
