@@ -389,9 +389,10 @@ def _fit_columns(mesh: TetMesh, patterns: list[LoadPattern], units: np.ndarray, 
 
 def inverted_elements(mesh: TetMesh, displacement: np.ndarray) -> int:
     """Number of tets with det F <= 0 after displacement (n, 3) mm: det F is the ratio of the
-    deformed to the reference signed volume, so no gradient is needed."""
+    deformed to the reference signed volume, which is positive (``TetMesh``), so no gradient and
+    no reference volume is needed."""
     deformed = tet_signed_volumes(mesh.points + np.asarray(displacement, dtype=float).reshape(-1, 3), mesh.tets)
-    return int(np.sum(deformed * np.sign(tet_signed_volumes(mesh.points, mesh.tets)) <= 0))
+    return int(np.count_nonzero(deformed <= 0))
 
 
 def fine_pressure_field(solver, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNodes,

@@ -146,8 +146,8 @@ def _residual_jacobian(mesh: TetMesh, tet_of_voxel: np.ndarray, weights: np.ndar
     """d r_v / d u (v, 3n) of r_v = J_e (I(X_v + u(X_v)) + 1000) - ref_v, voxel v in tet e:
     J_e N_a(X_v) dI/dx  (the image moves under the voxel)  +  (I + 1000) J_e F_e^-T grad N_a
     (the tet's volume change scales the density), for the four nodes a of e."""
-    det = np.linalg.det(deformation)
-    volume_term = det[:, None, None] * np.einsum("mji,maj->mai", np.linalg.inv(deformation), shape_gradients)
+    det = mechanics.determinant(deformation)
+    volume_term = np.einsum("mij,maj->mai", mechanics.cofactor(deformation), shape_gradients)  # J F^-T grad N
     data = (det[tet_of_voxel][:, None, None] * weights[:, :, None] * gradient[:, None, :]
             + (value - AIR_HU)[:, None, None] * volume_term[tet_of_voxel])  # (v, 4, 3)
     nodes = mesh.tets[tet_of_voxel]
@@ -263,7 +263,7 @@ def fine_image(
             positions = voxels + shape_functions @ u_now
             value, gradient = sample_with_gradient(moving_image, ei_geometry, positions, moving_gradients)
             deformation = mechanics.displacement_gradient(mesh, u_now, gradients) + np.eye(3)
-            return np.linalg.det(deformation)[tet_of_voxel] * (value - AIR_HU) - reference, value, gradient, deformation
+            return mechanics.determinant(deformation)[tet_of_voxel] * (value - AIR_HU) - reference, value, gradient, deformation
 
         def objective(u_now, residual, springs):
             d = u_now.ravel() - u_c

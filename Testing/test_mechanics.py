@@ -579,3 +579,35 @@ def test_check_anchored_separates_bodies_that_touch_at_a_single_node():
     with pytest.raises(InputError, match="no fixed nodes|collinear"):
         M.check_anchored(mesh, np.array([0, 1, 2, 3]))
     M.check_anchored(mesh, np.arange(7))
+
+
+def test_determinant_and_cofactor_match_numpy_and_survive_singular_matrices():
+    rng = np.random.default_rng(7)
+    F = np.eye(3) + 0.4 * rng.normal(size=(500, 3, 3))
+    F[0] = [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.5, -1.0, 2.0]]  # rank 2: no inverse
+    det = M.determinant(F)
+    cof = M.cofactor(F)
+    assert np.allclose(det, np.linalg.det(F), rtol=1e-12, atol=1e-12)
+    regular = np.abs(det) > 1e-3
+    expected = det[regular, None, None] * np.swapaxes(np.linalg.inv(F[regular]), 1, 2)
+    assert np.allclose(cof[regular], expected, rtol=1e-10, atol=1e-12)
+    # F cof(F)^T = det(F) I for every F, singular ones included
+    assert np.allclose(F @ np.swapaxes(cof, 1, 2), det[:, None, None] * np.eye(3), atol=1e-12)
+    assert det[0] == pytest.approx(0.0, abs=1e-12) and np.abs(cof[0]).max() > 1.0
+
+
+def test_inverted_elements_counts_tets_turned_inside_out():
+    from LungFERegLib.fitting import inverted_elements
+
+    mesh = box_mesh((3, 3, 3), jitter=0.1)
+    X = mesh.points
+    assert inverted_elements(mesh, np.zeros_like(X)) == 0
+    assert inverted_elements(mesh, -0.5 * X) == 0  # uniform compression keeps orientation
+    mirrored = X * [-1.0, 1.0, 1.0] - X  # x -> -x turns every tet inside out
+    assert inverted_elements(mesh, mirrored) == mesh.n_tets
+    # push one node through the opposite face of its first tet
+    tet = mesh.tets[0]
+    u = np.zeros_like(X)
+    centroid = X[tet[1:]].mean(axis=0)
+    u[tet[0]] = 2.0 * (centroid - X[tet[0]])
+    assert 1 <= inverted_elements(mesh, u) < mesh.n_tets
