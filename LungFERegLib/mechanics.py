@@ -47,8 +47,10 @@ DIRECT_MAX_DOFS = 10_000
 #: one solve (4.2 s), and 517 k in 71 s at 9.2 GB peak, where AMG-CG takes 22 s.
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
-#: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets.
-ASSEMBLY_CHUNK = 250_000
+#: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets (144 per
+#: tet). Small chunks also reuse their buffers: the phantom's 62 k-tet stiffness takes 0.65 s in
+#: chunks of 32 k on its first call in a process, 1.9 s in one chunk (fresh pages for 200 MB).
+ASSEMBLY_CHUNK = 32_000
 #: Threads of scikit-fem's form kernels (its ``nthreads``: the local-matrix entries are split
 #: between threads, and numpy releases the GIL inside them). Phantom stiffness, 62 k tets, 2 cores:
 #: 0.82 -> 0.65 s warm, 1.3 -> 0.7 s on the first call.
@@ -130,24 +132,32 @@ def _assemble(mesh: TetMesh, form, fields: dict[str, np.ndarray], chunk_size: in
               progress: Progress = None, what: str = "assembling"):
     """Assemble a scikit-fem form over vector P1 with one quadrature point per tet, in element
     chunks. ``fields`` are per-element arrays with the element axis last, (..., m); each is passed
-    to the form as a constant per element. Returns a csr_matrix (bilinear) or an array (linear)."""
+    to the form as a constant per element. Returns a csr_matrix (bilinear) or an array (linear).
+    The chunks' matrices are summed once at the end (their triplets concatenated), so the cost
+    stays linear in the number of chunks."""
     from skfem import Basis, ElementTetP1, ElementVector
 
     skmesh = _skfem_mesh(mesh)
     element = ElementVector(ElementTetP1())
     m = mesh.n_tets
     starts = range(0, m, chunk_size)
-    total = None
+    parts = []
     for count, start in enumerate(starts):
         idx = np.arange(start, min(start + chunk_size, m))
         basis = Basis(skmesh, element, intorder=1, elements=idx, disable_doflocs=True)
         part = form.assemble(basis, **{name: value[..., idx, None] for name, value in fields.items()})
-        total = part if total is None else total + part
+        parts.append(part.tocoo() if sp.issparse(part) else part)
         if progress is not None:
             progress((count + 1) / len(starts), what)
-    if sp.issparse(total):
-        total = total.tocsr()
-        total.sum_duplicates()
+    if not sp.issparse(parts[0]):
+        return np.sum(parts, axis=0)
+    if len(parts) == 1:
+        total = parts[0].tocsr()
+    else:
+        total = sp.coo_matrix((np.concatenate([p.data for p in parts]),
+                               (np.concatenate([p.row for p in parts]), np.concatenate([p.col for p in parts]))),
+                              shape=parts[0].shape).tocsr()
+    total.sum_duplicates()
     return total
 
 
