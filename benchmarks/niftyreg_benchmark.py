@@ -15,7 +15,7 @@ What it does (DESIGN.md §6-7, issue 5):
 6. prints the machine and the commands, and writes ``benchmarks/results/niftyreg.md``.
 
 Usage: ``.venv/bin/python benchmarks/niftyreg_benchmark.py [--work DIR] [--threads 2] [--skip-fe]
-[--lncc] [--spacing MM] [--report FILE]``
+[--lncc] [--spacing MM] [--repeat N] [--reuse] [--report FILE]``
 """
 
 from __future__ import annotations
@@ -119,6 +119,34 @@ def displacement_rms(u: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> floa
     return float(np.sqrt(np.mean(np.sum((u[mask] - truth[mask]) ** 2, axis=-1))))
 
 
+def strain_maps_of(bindir: Path, ph: Path, cpp: Path, disp: Path, mask: np.ndarray, folder: Path) -> float:
+    """What a reg_f3d user adds to get strain maps (``reg_transform -disp``, then the strain of that
+    field written as volumes); returns its wall time in s."""
+    t_disp = run([bindir / "reg_transform", "-ref", ph / "ee_ct.nii.gz", "-disp", cpp, disp])
+    t_maps = time.perf_counter()
+    u_nr, g_nr = read_displacement_field(disp)
+    write_strain_maps(field_strain(u_nr, g_nr, mask), g_nr, folder)
+    return t_disp + time.perf_counter() - t_maps
+
+
+def interleaved_timings(repeat: int, reg_command: list, cpp: Path, fe_command: list, bindir: Path, ph: Path,
+                        work: Path, mask: np.ndarray) -> dict:
+    """``repeat`` pairs of runs, alternating reg_f3d (to strain maps) and ``lungfereg run`` with the
+    image step, so that both see the same state of a noisy shared machine; the ratio of each pair
+    is steadier than either time."""
+    pairs = []
+    for k in range(repeat):
+        t_reg = run(reg_command)
+        t_reg += strain_maps_of(bindir, ph, cpp, work / "disp_repeat.nii.gz", mask, work / "strain_repeat")
+        t_fe = run(fe_command)
+        pairs.append((t_reg, t_fe))
+        log(f"pair {k + 1}/{repeat}: reg_f3d to strain maps {t_reg:.1f} s, lungfereg run {t_fe:.1f} s, "
+            f"ratio {t_fe / t_reg:.2f}")
+    reg, fe = np.array(pairs).T
+    return {"pairs": pairs, "median_reg_s": float(np.median(reg)), "median_fe_s": float(np.median(fe)),
+            "median_ratio": float(np.median(fe / reg)), "ratio_range": [float((fe / reg).min()), float((fe / reg).max())]}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path,
@@ -137,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also run reg_f3d -sx 3 -ln 4 -be 0.001 --lncc 3 (DESIGN §7: ~100 s)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse control-point grids and the FE folder already in --work")
+    parser.add_argument("--repeat", type=int, default=0, metavar="N",
+                        help="also time N interleaved pairs of reg_f3d --ssd (to strain maps) and lungfereg run "
+                             "with the image step, and report the median ratio (default 0: none)")
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "niftyreg.md")
     args = parser.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -178,11 +209,12 @@ def main(argv: list[str] | None = None) -> int:
         runs["reg_f3d -sx 3 -ln 4 -be 0.001 --lncc 3"] = ["-sx", "3", "-ln", "4", "-be", "0.001", "--lncc", "3"]
     if not args.skip_defaults:
         runs["reg_f3d (defaults)"] = []
-    cpps = {}
+    cpps, reg_commands, fe_commands = {}, {}, {}
     for n, (label, options) in enumerate(runs.items()):
         cpp = work / f"cpp_{n}.nii.gz"
         command = [bindir / "reg_f3d", "-ref", ph / "ee_ct.nii.gz", "-flo", ph / "ei_ct.nii.gz", "-cpp", cpp,
                    "-res", work / f"res_{n}.nii.gz", "-omp", str(args.threads), *options]
+        reg_commands[label] = command
         if args.reuse and cpp.exists() and label in times:
             t = times[label]
             COMMANDS.append(" ".join(shlex.quote(str(c)) for c in command) + "   # reused")
@@ -193,14 +225,11 @@ def main(argv: list[str] | None = None) -> int:
         u, gu = read_displacement_field(cpp, reference_geometry=g)
         t_read = time.perf_counter() - t_read
         disp = work / f"disp_{n}.nii.gz"
-        t_disp = run([bindir / "reg_transform", "-ref", ph / "ee_ct.nii.gz", "-disp", cpp, disp])
-        t_maps = time.perf_counter()  # what a user adds to get strain maps: the strain of the field, written
-        u_nr, g_nr = read_displacement_field(disp)
-        write_strain_maps(field_strain(u_nr, g_nr, ee_mask), g_nr, work / f"strain_{n}")
-        t_maps = time.perf_counter() - t_maps
+        t_after = strain_maps_of(bindir, ph, cpp, disp, ee_mask, work / f"strain_{n}")
+        u_nr, _ = read_displacement_field(disp)
         rows[label] = {"vs_truth": versus_truth(field_strain(u, gu, ee_mask), truth, ee_mask),
                        "disp_rms_mm": displacement_rms(u, truth_u, ee_mask), "time_s": t,
-                       "to_strain_maps_s": t + t_disp + t_maps, "cpp_eval_s": t_read,
+                       "to_strain_maps_s": t + t_after, "cpp_eval_s": t_read,
                        "max_diff_vs_reg_transform_mm": float(np.abs(u - u_nr).max())}
         cpps[label] = cpp
         log(f"{label}: {t:.1f} s, r(zz) {rows[label]['vs_truth']['zz']['pearson_r']:.3f}, "
@@ -216,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         command = [lungfereg, "run", "--ee", ph / "ee_mask.nii.gz", "--ei", ph / "ei_mask.nii.gz",
                    "--ct", ph / "ee_ct.nii.gz", *extra, "--fixed", ph / "fixed_mask.nii.gz", "--out", fe_out,
                    "--overwrite", "--quiet"]
+        fe_commands[key] = command
         complete = all((fe_out / n).exists() for n in ("strain_zz.nii.gz", "jacobian.nii.gz", "lung_mask.nii.gz"))
         try:
             if args.reuse and complete and key in times:
@@ -244,11 +274,17 @@ def main(argv: list[str] | None = None) -> int:
             fe_note = f"`lungfereg run` failed (exit {exc.returncode}): {(exc.stderr or '')[-600:].strip()}"
             log(fe_note)
 
-    write_report(args.report, rows, fe_vs_nr, fe_note, bindir, g, ee_mask, t_phantom, args.threads, args.seed)
+    interleaved = None
+    ssd = "reg_f3d -sx 3 -ln 4 -be 0.001 --ssd"
+    if args.repeat > 0 and "fe_image" in fe_commands and fe_note is None:
+        interleaved = interleaved_timings(args.repeat, reg_commands[ssd], cpps[ssd], fe_commands["fe_image"],
+                                          bindir, ph, work, ee_mask)
+    write_report(args.report, rows, fe_vs_nr, fe_note, bindir, g, ee_mask, t_phantom, args.threads, args.seed,
+                 interleaved)
     (args.report.with_suffix(".json")).write_text(json.dumps(
         {"machine": machine(), "rows": rows, "fe_vs_niftyreg": {k: v["comparison"]["whole_lung"]
                                                                   for k, v in fe_vs_nr.items()},
-         "commands": COMMANDS}, indent=1))
+         "interleaved_timings": interleaved, "commands": COMMANDS}, indent=1))
     log(f"report written to {args.report}")
     return 0
 
@@ -258,7 +294,7 @@ def _fmt(value, digits=3) -> str:
 
 
 def write_report(path: Path, rows: dict, fe_vs_nr: dict, fe_note: str | None, bindir: Path, g, mask,
-                 t_phantom: float, threads: int, seed: int) -> None:
+                 t_phantom: float, threads: int, seed: int, interleaved: dict | None = None) -> None:
     lines = ["# NiftyReg vs LungFEReg on the synthetic phantom", "",
              f"Machine: {machine()}. NiftyReg 1.5.70rc1 (PyPI build, {bindir}), reg_f3d -omp {threads}.",
              f"Phantom: `lungfereg phantom` seed {seed}, grid {g.size} voxels of {tuple(round(s, 3) for s in g.spacing)} mm, "
@@ -275,6 +311,16 @@ def write_report(path: Path, rows: dict, fe_vs_nr: dict, fe_note: str | None, bi
         v = row["vs_truth"]
         lines.append(f"| {label} | {_fmt(row['time_s'], 1)} | {_fmt(row.get('to_strain_maps_s'), 1)} | " + " | ".join(_fmt(v[c]["pearson_r"]) for c in COMPONENTS)
                      + f" | {_fmt(v['J']['rms_error'])} | {_fmt(v['zz']['rms_error'])} | {_fmt(row['disp_rms_mm'])} |")
+    if interleaved:
+        pairs = interleaved["pairs"]
+        lines += ["", f"Interleaved timing ({len(pairs)} pairs, each reg_f3d -sx 3 -ln 4 -be 0.001 --ssd to strain "
+                      "maps followed by `lungfereg run` with the image step, so that both see the same machine "
+                      "state):", "",
+                  "| pair | reg_f3d to strain maps (s) | lungfereg run, image (s) | ratio |", "|---|---|---|---|"]
+        lines += [f"| {k + 1} | {a:.1f} | {b:.1f} | {b / a:.2f} |" for k, (a, b) in enumerate(pairs)]
+        lo, hi = interleaved["ratio_range"]
+        lines += [f"| median | {interleaved['median_reg_s']:.1f} | {interleaved['median_fe_s']:.1f} | "
+                  f"**{interleaved['median_ratio']:.2f}** (range {lo:.2f}-{hi:.2f}) |"]
     lines += ["", "Mean strain inside the EE lung (truth → method):", ""]
     lines += ["| method | ε_xx | ε_yy | ε_zz | J |", "|---|---|---|---|---|"]
     for label, row in rows.items():
