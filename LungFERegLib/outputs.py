@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -21,6 +24,10 @@ from .pipeline import RegistrationResult
 
 log = logging.getLogger(__name__)
 
+#: Threads writing the output volumes. Each holds one volume and its SimpleITK copy (0.7 GB on an
+#: 86 M-voxel grid), hence the cap.
+VOLUME_WRITERS = max(1, min(os.cpu_count() or 1, 4))
+
 
 def tet_region_labels(mesh: TetMesh, result: RegistrationResult) -> np.ndarray:
     """Per-tet region code: the largest code of the tet's boundary facets, -1 for interior tets."""
@@ -30,30 +37,51 @@ def tet_region_labels(mesh: TetMesh, result: RegistrationResult) -> np.ndarray:
     return labels
 
 
+def _volumes(result: RegistrationResult) -> list[tuple[str, Callable[[], np.ndarray], bool]]:
+    """(file name, function building the array (k, j, i[, 3]), is_vector) of every output volume.
+    The strain volumes are built from the compact cell fields only when written, then freed."""
+    def cells(name: str) -> Callable[[], np.ndarray]:
+        return lambda: result.grid_strain[name].astype(np.float32, copy=False)
+
+    volumes = [("displacement.nii.gz", lambda: result.grid_displacement.astype(np.float32, copy=False), True)]
+    volumes += [(f"strain_{name}.nii.gz", cells(name), False) for name in TENSOR_COMPONENTS]
+    volumes += [("jacobian.nii.gz", cells("J"), False)]
+    volumes += [(f"principal_strain_{name[1]}.nii.gz", cells(name), False) for name in ("e1", "e2", "e3")]
+    volumes += [(f"green_lagrange_{c}.nii.gz", cells(f"E_{c}"), False) for c in TENSOR_COMPONENTS
+                if f"E_{c}" in result.grid_strain]
+    volumes += [("lung_mask.nii.gz", lambda: result.grid_lung_mask.astype(np.uint8), False)]
+    return volumes
+
+
 def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: dict | None = None,
                       export_suffixes: tuple[str, ...] = ()) -> None:
     """Write every file of the CLI contract into ``folder`` (which must exist); with
-    export_suffixes (e.g. ".inp", ".msh") also mesh_ee<suffix> through meshio."""
+    export_suffixes (e.g. ".inp", ".msh") also mesh_ee<suffix> through meshio.
+
+    The volumes are written by ``VOLUME_WRITERS`` threads while this one writes the meshes and the
+    report: SimpleITK releases the GIL while it compresses, which is most of the output time on
+    a clinical grid (18 volumes of 86 M voxels: 16 s in one thread)."""
     from . import report
 
     folder = Path(folder)
     geometry = result.reference_geometry
 
-    def volume(name: str) -> np.ndarray:  # built now (GriddedCellFields), written, then freed
-        return result.grid_strain[name].astype(np.float32, copy=False)
+    def write_volume(name: str, build: Callable[[], np.ndarray], is_vector: bool) -> None:
+        write_image(folder / name, build(), geometry, is_vector=is_vector)
 
-    write_image(folder / "displacement.nii.gz", result.grid_displacement.astype(np.float32, copy=False), geometry,
-                is_vector=True)
-    for name in TENSOR_COMPONENTS:
-        write_image(folder / f"strain_{name}.nii.gz", volume(name), geometry)
-    write_image(folder / "jacobian.nii.gz", volume("J"), geometry)
-    for name in ("e1", "e2", "e3"):
-        write_image(folder / f"principal_strain_{name[1]}.nii.gz", volume(name), geometry)
-    for name in (f"E_{c}" for c in TENSOR_COMPONENTS):
-        if name in result.grid_strain:
-            write_image(folder / f"green_lagrange_{name[2:]}.nii.gz", volume(name), geometry)
-    write_image(folder / "lung_mask.nii.gz", result.grid_lung_mask.astype(np.uint8), geometry)
+    with ThreadPoolExecutor(max_workers=VOLUME_WRITERS, thread_name_prefix="lungfereg-volume") as pool:
+        pending = [pool.submit(write_volume, *volume) for volume in _volumes(result)]
+        _write_meshes(result, folder, export_suffixes)  # should it fail, leaving waits for the writers
+        for job in pending:
+            job.result()  # re-raises the error of a failed volume
+    report.write_report(result, folder / "report.png", extras=figure_extras)
+    summary = dict(result.summary)
+    summary["files"] = sorted({p.name for p in folder.iterdir()} | {"summary.json"})
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
 
+
+def _write_meshes(result: RegistrationResult, folder: Path, export_suffixes: tuple[str, ...]) -> None:
+    """The EE and predicted EI meshes (VTU, and any meshio exports) and the three surfaces (VTP)."""
     mesh = result.ee_mesh
     cell_data = {name: value for name, value in result.element_strain.items()}
     cell_data["region"] = tet_region_labels(mesh, result)
@@ -72,10 +100,6 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     mesh_io.write_vtp(folder / "boundary_regions.vtp", mesh.points[nodes], local, {},
                       cell_data={"region": result.facet_regions.astype(np.int32)})
     mesh_io.write_vtp(folder / "surface_ei.vtp", result.ei_surface_points, result.ei_surface_triangles, {})
-    summary = dict(result.summary)
-    summary["files"] = sorted(p.name for p in folder.iterdir()) + ["report.png", "summary.json"]
-    (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
-    report.write_report(result, folder / "report.png", extras=figure_extras)
 
 
 def _json_default(value):
