@@ -266,6 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lungfereg: interrupted; no output folder was written", file=sys.stderr)
         return 130
+    except Exception as exc:  # not the user's input: one line, the traceback under --verbose
+        if args.verbose:
+            raise
+        print(f"lungfereg {args.command}: error: {type(exc).__name__}: {exc} (no output folder was written; "
+              "--verbose shows the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

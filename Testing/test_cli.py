@@ -314,6 +314,29 @@ def test_overwrite_replaces_an_old_output_folder_atomically(phantom_dir, tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]  # no .old or .partial folder left
 
 
+def test_a_failed_volume_write_leaves_no_folder_and_exits_1(phantom_dir, tmp_path, monkeypatch, capsys):
+    """The volumes are written by a pool of threads: an error in one of them still reaches the
+    caller, after the others, and the partial folder is removed."""
+    from LungFERegLib import outputs
+
+    real = outputs.write_image
+
+    def full_disk(path, *args, **kwargs):
+        if Path(path).name == "strain_xy.nii.gz":
+            raise OSError(28, "No space left on device (simulated)")
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(outputs, "write_image", full_disk)
+    out = tmp_path / "R"
+    assert main(run_args(phantom_dir, out, "--fine", "none")) == 1
+    message = capsys.readouterr().err
+    assert "No space left on device (simulated)" in message and "--verbose" in message
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(OSError, match="simulated"):
+        main(["--verbose", *run_args(phantom_dir, out, "--fine", "none")])
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_cancel_during_a_run_leaves_no_folder(phantom_dir, tmp_path):
     from LungFERegLib.cli import run_case
     from LungFERegLib.pipeline import Cancelled, RegistrationOptions
