@@ -48,8 +48,8 @@ DIRECT_MAX_DOFS = 10_000
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
 #: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets (144 per
-#: tet). Small chunks also reuse their buffers: the phantom's 62 k-tet stiffness takes 0.65 s in
-#: chunks of 32 k on its first call in a process, 1.9 s in one chunk (fresh pages for 200 MB).
+#: tet). Small chunks also reuse their buffers: the phantom's 62 k-tet stiffness takes 0.7 s in
+#: chunks of 32 k on its first call in a process, 1.1-1.3 s in one chunk (fresh pages for 200 MB).
 ASSEMBLY_CHUNK = 32_000
 #: Threads of scikit-fem's form kernels (its ``nthreads``: the local-matrix entries are split
 #: between threads, and numpy releases the GIL inside them). Phantom stiffness, 62 k tets, 2 cores:
@@ -551,7 +551,7 @@ def displacement_gradient(mesh: TetMesh, u: np.ndarray, gradients: np.ndarray | 
 
 
 def determinant(F: np.ndarray) -> np.ndarray:
-    """det F (m,) of 3x3 matrices F (m, 3, 3), by the rule of Sarrus (5x faster than
+    """det F (m,) of 3x3 matrices F (m, 3, 3), expanded along the first row (5x faster than
     ``np.linalg.det``'s batched LU for many small matrices)."""
     a, b, c = F[:, 0, 0], F[:, 0, 1], F[:, 0, 2]
     d, e, f = F[:, 1, 0], F[:, 1, 1], F[:, 1, 2]
