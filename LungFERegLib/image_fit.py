@@ -4,13 +4,15 @@ Surfaces say where the lung boundary goes, not how the tissue slides along it or
 The EE and EI CT images carry that information (vessels, airways). This step finds nodal
 displacements u (n, 3) of the EE mesh that minimise
 
-    D(u) = 1/N sum_v [ J_v (I_EI(X_v + u(X_v)) + 1000) - (I_EE(X_v) + 1000) ]^2 / s^2     (image)
+    D(u) = 1/N sum_v [ J_v (I_EI(X_v + u(X_v)) + d + 1000) - (I_EE(X_v) + 1000) ]^2 / s^2  (image)
          + alpha / (E V) (u - u_c)' K (u - u_c)                                           (elasticity)
          + gamma u' P u                                                                   (smoothness)
          + beta  sum_s A_s / A (n_s . (x_s - q_s))^2 / h^2                                 (surface)
 
 over the EE lung voxels X_v: the mass-preserving sum of squared differences (an expanded voxel holds
-the same tissue spread over J times the volume, so HU + 1000 scales by 1 / J), the elastic energy
+the same tissue spread over J times the volume, so HU + 1000 scales by 1 / J; d is one global HU
+offset of the EI CT, fitted too, because this reads absolute HU and a calibration difference
+between the scans would otherwise pass for volume change), the elastic energy
 of the departure from the coarse FE solution u_c (the physics as regulariser, in units of strain^2),
 the jumps of the displacement gradient across interior faces (mechanics.gradient_jump_matrix, a
 discrete H2 seminorm that is blind to affine motion), and the point-to-plane surface mismatch of the
@@ -51,6 +53,8 @@ from .resample import locate_inside
 log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 AIR_HU = -1000.0
+#: Above this fitted EI CT offset (HU) the fit warns that the two CTs may not share a calibration.
+OFFSET_WARNING_HU = 50.0
 
 
 def smoothed(image: np.ndarray, geometry: ImageGeometry, sigma_mm: float) -> np.ndarray:
@@ -181,6 +185,7 @@ def fine_image(
     progress: Progress | None = None,
     ee_lung_geometry: ImageGeometry | None = None,
     motion_margin_mm: float = 10.0,
+    fit_offset: bool = True,
 ) -> FitResult:
     """Gauss–Newton image registration of the EE mesh regularised by its FE stiffness (see module
     docstring), with Huber-weighted intensity residuals and a backtracking line search on the total
@@ -197,6 +202,10 @@ def fine_image(
     in benchmarks/fine_methods.py. Voxels closer than boundary_margin_mm to
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
+    fit_offset: fit the EI CT's global HU offset d as well (weighted least squares at the start of
+    each iteration, given u; reported as ``ei_offset_HU``). On the seed-0 phantom an EI CT 30 HU
+    brighter gives RMS(J) 0.118 without it and 0.044 with it (0.043 unshifted); with nothing to
+    find it costs 0.0004 (fitted d +0.5 HU). A warning is logged beyond ``OFFSET_WARNING_HU``.
     iterations_per_level: one count for every level, or one per level. (5, 4): on five phantoms
     (seeds 0-2, oblique and RAS grids) a fifth iteration at the finest level changed the
     intensity RMS by less than 0.1 HU and left RMS(J) equal or up to 0.0012 worse, so it is not run.
@@ -250,6 +259,7 @@ def fine_image(
     total = sum(counts)
     step = 0
     solver = None
+    offset = 0.0
     for sigma, count in zip(levels_mm, counts):
         fixed_image = smoothed(ee_ct, ee_geometry, sigma)
         moving_image = smoothed(ei_ct, ei_geometry, sigma)
@@ -258,12 +268,15 @@ def fine_image(
         threshold = 2.0 * spread
         moving_gradients = index_gradients(moving_image)
 
-        def image_residual(u_now):
-            """(residual (v,), I_EI value (v,), its LPS gradient (v, 3), F per tet (m, 3, 3)) at u_now."""
+        def image_residual(u_now, shift):
+            """(residual (v,), I_EI value + shift (v,), its LPS gradient (v, 3), F per tet (m, 3, 3),
+            J per voxel (v,)) at u_now, with the EI CT shifted by ``shift`` HU."""
             positions = voxels + shape_functions @ u_now
             value, gradient = sample_with_gradient(moving_image, ei_geometry, positions, moving_gradients)
             deformation = mechanics.displacement_gradient(mesh, u_now, gradients) + np.eye(3)
-            return mechanics.determinant(deformation)[tet_of_voxel] * (value - AIR_HU) - reference, value, gradient, deformation
+            volume_ratio = mechanics.determinant(deformation)[tet_of_voxel]
+            value = value + shift
+            return volume_ratio * (value - AIR_HU) - reference, value, gradient, deformation, volume_ratio
 
         def objective(u_now, residual, springs):
             d = u_now.ravel() - u_c
@@ -273,10 +286,15 @@ def fine_image(
             return (np.mean(_huber(residual, threshold)) / spread**2 + 0.5 * elastic_weight * d @ (stiffness @ d)
                     + 0.5 * x @ (jumps @ x) + surface_weight * surface)
 
-        state = image_residual(u)
+        state = image_residual(u, offset)
         for iteration in range(count):
             step += 1
-            residual, value, gradient, deformation = state
+            residual, value, gradient, deformation, volume_ratio = state
+            if fit_offset:  # the EI CT's HU offset: the weighted least-squares shift given this u
+                w = _huber_weights(residual, threshold) * volume_ratio
+                change = -float(np.sum(w * residual) / max(float(np.sum(w * volume_ratio)), 1e-300))
+                offset += change
+                residual, value = residual + volume_ratio * change, value + change
             image_rms.append(float(np.sqrt(np.mean(residual**2))))
             robust = _huber_weights(residual, threshold) / (spread**2 * len(residual))
             g_matrix = _residual_jacobian(mesh, tet_of_voxel, weights, value, gradient, deformation, gradients)
@@ -297,7 +315,7 @@ def fine_image(
             current = objective(u, residual, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing
                 if inverted_elements(mesh, u + du) == 0:
-                    trial = image_residual(u + du)  # kept for the next iteration when accepted
+                    trial = image_residual(u + du, offset)  # kept for the next iteration when accepted
                     if objective(u + du, trial[0], springs) < current:
                         u, state = u + du, trial
                         break
@@ -308,5 +326,8 @@ def fine_image(
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
             "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size),
             "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),
-            "ei_ct_crop_size": list(ei_geometry.size)}
+            "ei_ct_crop_size": list(ei_geometry.size), "ei_offset_HU": offset if fit_offset else None}
+    if fit_offset and abs(offset) > OFFSET_WARNING_HU:
+        log.warning("the EI CT reads %+.0f HU against the EE CT after the density change: check that both CTs "
+                    "are calibrated HU of the same patient (the fit corrected for it)", -offset)
     return FitResult(u, {}, step, surface_plane_rms(u, surf, target, tree), history, info)

@@ -172,6 +172,33 @@ def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image
     assert rms_J < 0.03, rms_J
 
 
+def test_an_hu_offset_between_the_scans_is_fitted_not_read_as_volume_change(affine_case, image_run, monkeypatch):
+    """Mass preservation reads absolute HU (HU + 1000 scales by 1 / J), so an EI CT calibrated 30 HU
+    brighter would otherwise pass for less expansion. The step fits one global EI offset: it
+    recovers -30 HU and the same strain; with the offset fit switched off J is biased."""
+    import functools
+
+    from LungFERegLib import image_fit
+
+    geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
+    brighter = (geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct + 30.0)
+    truth = strain_measures(AFFINE - np.eye(3))["J"]
+
+    def rms_J(result) -> float:
+        deep = _deep_lung(result, ee_mask, geometry)
+        return float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth) ** 2)))
+
+    fitted = _register(brighter, "image")
+    offset = fitted.summary["loads"]["fine_info"]["ei_offset_HU"]
+    assert offset == pytest.approx(-30.0, abs=3.0)
+    assert abs(image_run.summary["loads"]["fine_info"]["ei_offset_HU"]) < 3.0  # none to find
+    assert rms_J(fitted) < 0.03 and abs(rms_J(fitted) - rms_J(image_run)) < 0.005
+    monkeypatch.setattr(image_fit, "fine_image", functools.partial(image_fit.fine_image, fit_offset=False))
+    ignored = _register(brighter, "image")
+    assert ignored.summary["loads"]["fine_info"]["ei_offset_HU"] is None
+    assert rms_J(ignored) > 2.0 * rms_J(fitted), (rms_J(ignored), rms_J(fitted))
+
+
 def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):
     """CTs that extend far beyond the lung (a clinical field of view; here 24 voxels of soft
     tissue around the test CT) are cropped to what the fit reads before smoothing, so the fit is
