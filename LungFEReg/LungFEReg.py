@@ -158,6 +158,7 @@ class LungFERegParameterNode:
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
     hilumTranslate: bool = False
+    fitHuOffset: bool = False
     outputPrefix: str = "LungFEReg"
     createStrainVolumes: bool = True
     createModels: bool = True
@@ -468,6 +469,7 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             solver=p.solver.value,
             green_lagrange=p.greenLagrange,
             hilum="translate" if p.hilumTranslate else "fixed",
+            fit_hu_offset=p.fitHuOffset,
         )
         return self.process(
             p.eeSegmentation, p.eeSegmentId, p.eiSegmentation, p.eiSegmentId, p.referenceVolume,

@@ -61,7 +61,8 @@ def _options_from(args: argparse.Namespace):
 
     return RegistrationOptions(mesh_size_mm=args.mesh_size, youngs_modulus_kpa=args.E, poisson_ratio=args.nu,
                                fine=args.fine, solver=args.solver, load_basis=args.load_basis,
-                               allow_inverted=args.allow_inverted, hilum=args.hilum).validated()
+                               allow_inverted=args.allow_inverted, hilum=args.hilum,
+                               fit_hu_offset=args.fit_hu_offset).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -194,6 +195,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="fixed: the airway/hilum region does not move (default); translate: each lung may "
                         "also shift rigidly, fitted with the loads (scans whose airways are not at the same "
                         "place, e.g. pre-aligned per phase)")
+    p.add_argument("--fit-hu-offset", action="store_true",
+                   help="image step: also fit one HU offset of the EI CT against the EE CT, for scans from "
+                        "different scanners or protocols (mass preservation reads absolute HU; the summary "
+                        "reports the offset the fit would take either way)")
     p.add_argument("--allow-inverted", action="store_true",
                    help="keep a result with inverted elements instead of failing")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

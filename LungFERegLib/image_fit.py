@@ -10,9 +10,9 @@ displacements u (n, 3) of the EE mesh that minimise
          + beta  sum_s A_s / A (n_s . (x_s - q_s))^2 / h^2                                 (surface)
 
 over the EE lung voxels X_v: the mass-preserving sum of squared differences (an expanded voxel holds
-the same tissue spread over J times the volume, so HU + 1000 scales by 1 / J; d is one global HU
-offset of the EI CT, fitted too, because this reads absolute HU and a calibration difference
-between the scans would otherwise pass for volume change), the elastic energy
+the same tissue spread over J times the volume, so HU + 1000 scales by 1 / J; d is 0, or, with
+``fit_offset``, one global HU offset of the EI CT fitted with u: this term reads absolute HU, so a
+calibration difference between the scans would otherwise pass for volume change), the elastic energy
 of the departure from the coarse FE solution u_c (the physics as regulariser, in units of strain^2),
 the jumps of the displacement gradient across interior faces (mechanics.gradient_jump_matrix, a
 discrete H2 seminorm that is blind to affine motion), and the point-to-plane surface mismatch of the
@@ -53,8 +53,10 @@ from .resample import locate_inside
 log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 AIR_HU = -1000.0
-#: Above this fitted EI CT offset (HU) the fit warns that the two CTs may not share a calibration.
-OFFSET_WARNING_HU = 50.0
+#: Beyond this HU offset between the CTs, which mass preservation would read as volume change, the
+#: step warns and suggests fitting it (a fitted offset beyond OFFSET_FIT_WARNING_HU also warns).
+OFFSET_WARNING_HU = 10.0
+OFFSET_FIT_WARNING_HU = 50.0
 
 
 def smoothed(image: np.ndarray, geometry: ImageGeometry, sigma_mm: float) -> np.ndarray:
@@ -145,6 +147,24 @@ def _huber(residual: np.ndarray, threshold: float) -> np.ndarray:
     return np.where(magnitude <= threshold, 0.5 * residual**2, threshold * (magnitude - 0.5 * threshold))
 
 
+def _best_shift(state: tuple, threshold: float) -> float:
+    """The HU shift of the EI CT that the image term would take at this state, u held: the
+    Huber-weighted least-squares d of r_v + J_v d (state: ``image_residual``'s tuple)."""
+    residual, volume_ratio = state[0], state[4]
+    w = _huber_weights(residual, threshold) * volume_ratio
+    return -float(np.sum(w * residual) / max(float(np.sum(w * volume_ratio)), 1e-300))
+
+
+def _warn_about_calibration(offset_hu: float, fitted: bool) -> None:
+    if fitted and abs(offset_hu) > OFFSET_FIT_WARNING_HU:
+        log.warning("the EI CT reads %+.0f HU against the EE CT after the density change (fitted and corrected): "
+                    "check that both CTs are calibrated HU of the same patient", -offset_hu)
+    elif not fitted and abs(offset_hu) > OFFSET_WARNING_HU:
+        log.warning("the EI CT reads %+.0f HU against the EE CT after the density change; mass preservation "
+                    "reads absolute HU, so such an offset biases J. If the scans differ in scanner or protocol, "
+                    "run again with --fit-hu-offset", -offset_hu)
+
+
 def _residual_jacobian(mesh: TetMesh, tet_of_voxel: np.ndarray, weights: np.ndarray, value: np.ndarray,
                        gradient: np.ndarray, deformation: np.ndarray, shape_gradients: np.ndarray) -> sp.csr_matrix:
     """d r_v / d u (v, 3n) of r_v = J_e (I(X_v + u(X_v)) + 1000) - ref_v, voxel v in tet e:
@@ -185,7 +205,7 @@ def fine_image(
     progress: Progress | None = None,
     ee_lung_geometry: ImageGeometry | None = None,
     motion_margin_mm: float = 10.0,
-    fit_offset: bool = True,
+    fit_offset: bool = False,
 ) -> FitResult:
     """Gauss–Newton image registration of the EE mesh regularised by its FE stiffness (see module
     docstring), with Huber-weighted intensity residuals and a backtracking line search on the total
@@ -202,10 +222,13 @@ def fine_image(
     in benchmarks/fine_methods.py. Voxels closer than boundary_margin_mm to
     the lung boundary are left out of the image term: mapped slightly off the EI lung they would
     compare parenchyma with chest wall; the surface term holds the boundary.
-    fit_offset: fit the EI CT's global HU offset d as well (weighted least squares at the start of
-    each iteration, given u; reported as ``ei_offset_HU``). On the seed-0 phantom an EI CT 30 HU
-    brighter gives RMS(J) 0.118 without it and 0.044 with it (0.043 unshifted); with nothing to
-    find it costs 0.0004 (fitted d +0.5 HU). A warning is logged beyond ``OFFSET_WARNING_HU``.
+    fit_offset: fit the EI CT's global HU offset d with u (one more unknown in each Gauss–Newton
+    step, its row and column of the frozen matrix eliminated by their Schur complement: one more
+    solve per level; reported as ``ei_offset_HU``). Off by default, as the field trusts calibrated
+    HU: on five calibrated phantoms it finds +0.8 to +1.7 HU and costs 0.0003-0.0025 of RMS(J);
+    an EI CT 30 HU brighter gives RMS(J) 0.118 without it and 0.044 with it (seed 0). Either way
+    ``ei_offset_suggested_HU`` reports the offset the fit would take at the end (``_best_shift``),
+    and a warning suggests the option beyond ``OFFSET_WARNING_HU``.
     iterations_per_level: one count for every level, or one per level. (5, 4): on five phantoms
     (seeds 0-2, oblique and RAS grids) a fifth iteration at the finest level changed the
     intensity RMS by less than 0.1 HU and left RMS(J) equal or up to 0.0012 worse, so it is not run.
@@ -290,11 +313,6 @@ def fine_image(
         for iteration in range(count):
             step += 1
             residual, value, gradient, deformation, volume_ratio = state
-            if fit_offset:  # the EI CT's HU offset: the weighted least-squares shift given this u
-                w = _huber_weights(residual, threshold) * volume_ratio
-                change = -float(np.sum(w * residual) / max(float(np.sum(w * volume_ratio)), 1e-300))
-                offset += change
-                residual, value = residual + volume_ratio * change, value + change
             image_rms.append(float(np.sqrt(np.mean(residual**2))))
             robust = _huber_weights(residual, threshold) / (spread**2 * len(residual))
             g_matrix = _residual_jacobian(mesh, tet_of_voxel, weights, value, gradient, deformation, gradients)
@@ -311,23 +329,32 @@ def fine_image(
                                                    single_precision=True)
                 else:  # same sparsity as the last level's: PARDISO keeps its symbolic analysis
                     solver.refactor(system)
-            du = solver.solve(rhs).reshape(-1, 3)
+                if fit_offset:  # the offset's row and column of the Gauss-Newton matrix, frozen likewise
+                    coupling = weighted.T @ volume_ratio  # d r / d offset = J per voxel
+                    coupled = solver.solve(coupling)
+                    schur = float(np.sum(robust * volume_ratio**2) - coupling @ coupled)
+            du = solver.solve(rhs)
+            shift = 0.0
+            if fit_offset:  # the bordered system [[H, c], [c', e]] by its Schur complement
+                shift = (-float(np.sum(robust * volume_ratio * residual)) - coupling @ du) / schur
+                du = du - coupled * shift
+            du = du.reshape(-1, 3)
             current = objective(u, residual, springs)
             for _ in range(8):  # backtracking: decrease the objective, invert nothing
                 if inverted_elements(mesh, u + du) == 0:
-                    trial = image_residual(u + du, offset)  # kept for the next iteration when accepted
+                    trial = image_residual(u + du, offset + shift)  # kept for the next iteration when accepted
                     if objective(u + du, trial[0], springs) < current:
-                        u, state = u + du, trial
+                        u, offset, state = u + du, offset + shift, trial
                         break
                 du *= 0.5
+                shift *= 0.5
             if progress is not None:
                 progress(step / total, f"image level {sigma:g} mm: intensity rms {image_rms[-1]:.1f} HU")
         history.append(image_rms[-1])
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
             "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size),
             "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),
-            "ei_ct_crop_size": list(ei_geometry.size), "ei_offset_HU": offset if fit_offset else None}
-    if fit_offset and abs(offset) > OFFSET_WARNING_HU:
-        log.warning("the EI CT reads %+.0f HU against the EE CT after the density change: check that both CTs "
-                    "are calibrated HU of the same patient (the fit corrected for it)", -offset)
+            "ei_ct_crop_size": list(ei_geometry.size), "ei_offset_HU": offset if fit_offset else None,
+            "ei_offset_suggested_HU": offset + _best_shift(state, threshold)}
+    _warn_about_calibration(info["ei_offset_suggested_HU"], fit_offset)
     return FitResult(u, {}, step, surface_plane_rms(u, surf, target, tree), history, info)

@@ -55,6 +55,7 @@ class RegistrationOptions:
     smoothing_mm: float | None = None  # level-set smoothing of the masks; None: half the mesh size
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
     hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
+    fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -204,7 +205,7 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
 
         return fine_image(stiffness, mesh, boundary.fixed_nodes, surf, target, coarse, ee_ct, reference_geometry,
                           ei_ct, ei_ct_geometry, ee_mask, E, size, method=solver.method, progress=progress,
-                          ee_lung_geometry=ee_geometry)
+                          ee_lung_geometry=ee_geometry, fit_offset=options.fit_hu_offset)
     return coarse
 
 
@@ -376,7 +377,7 @@ def register(
         "units": {"length": "mm", "stress": "kPa", "strain": "1"},
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
-                    "smoothing_mm": smoothing, "hilum": options.hilum},
+                    "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

@@ -104,10 +104,10 @@ def affine_case():
     return geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct
 
 
-def _register(case, fine: str):
+def _register(case, fine: str, **options):
     geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = case
     return pipeline.register(ee_mask, geometry, ei_mask, geometry,
-                             RegistrationOptions(mesh_size_mm=2.0, fine=fine),
+                             RegistrationOptions(mesh_size_mm=2.0, fine=fine, **options),
                              fixed_mask=fixed, fixed_geometry=geometry,
                              ee_ct=ee_ct if fine == "image" else None,
                              ei_ct=ei_ct if fine == "image" else None)
@@ -172,13 +172,12 @@ def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image
     assert rms_J < 0.03, rms_J
 
 
-def test_an_hu_offset_between_the_scans_is_fitted_not_read_as_volume_change(affine_case, image_run, monkeypatch):
+def test_an_hu_offset_between_the_scans_is_reported_and_with_fit_hu_offset_fitted(affine_case, image_run, caplog):
     """Mass preservation reads absolute HU (HU + 1000 scales by 1 / J), so an EI CT calibrated 30 HU
-    brighter would otherwise pass for less expansion. The step fits one global EI offset: it
-    recovers -30 HU and the same strain; with the offset fit switched off J is biased."""
-    import functools
-
-    from LungFERegLib import image_fit
+    brighter passes for less expansion. By default the step says so (the offset it would take, and a
+    warning naming --fit-hu-offset); with ``fit_hu_offset`` it fits the offset with u, recovers
+    about -30 HU and the strain of the unshifted pair."""
+    import logging
 
     geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
     brighter = (geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct + 30.0)
@@ -188,14 +187,18 @@ def test_an_hu_offset_between_the_scans_is_fitted_not_read_as_volume_change(affi
         deep = _deep_lung(result, ee_mask, geometry)
         return float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth) ** 2)))
 
-    fitted = _register(brighter, "image")
-    offset = fitted.summary["loads"]["fine_info"]["ei_offset_HU"]
-    assert offset == pytest.approx(-30.0, abs=3.0)
-    assert abs(image_run.summary["loads"]["fine_info"]["ei_offset_HU"]) < 3.0  # none to find
+    plain = image_run.summary["loads"]["fine_info"]
+    assert plain["ei_offset_HU"] is None and abs(plain["ei_offset_suggested_HU"]) < 3.0  # none to find
+    with caplog.at_level(logging.WARNING, logger="LungFERegLib.image_fit"):
+        ignored = _register(brighter, "image")
+    info = ignored.summary["loads"]["fine_info"]
+    assert info["ei_offset_HU"] is None and info["ei_offset_suggested_HU"] < -10.0
+    assert "--fit-hu-offset" in caplog.text
+    fitted = _register(brighter, "image", fit_hu_offset=True)
+    info = fitted.summary["loads"]["fine_info"]
+    assert info["ei_offset_HU"] == pytest.approx(-30.0, abs=3.0)
+    assert fitted.summary["options"]["fit_hu_offset"] is True
     assert rms_J(fitted) < 0.03 and abs(rms_J(fitted) - rms_J(image_run)) < 0.005
-    monkeypatch.setattr(image_fit, "fine_image", functools.partial(image_fit.fine_image, fit_offset=False))
-    ignored = _register(brighter, "image")
-    assert ignored.summary["loads"]["fine_info"]["ei_offset_HU"] is None
     assert rms_J(ignored) > 2.0 * rms_J(fitted), (rms_J(ignored), rms_J(fitted))
 
 
