@@ -107,6 +107,7 @@ def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):
         assert float(row["volume_ratio"]) == pytest.approx(ratio, rel=0.03)
         assert float(row["J_mean"]) == pytest.approx(ratio, rel=0.06)
         assert float(row["strain_zz_mean"]) > 0 and float(row["time_s"]) > 0
+        assert row["fine"] == "none" and row["ei_offset_suggested_HU"] == ""  # no image step, no offset
         assert (out / name / "displacement.nii.gz").exists()
     # the stronger vertical stretch of alpha shows in its mean zz strain
     assert float(ok["alpha"]["strain_zz_mean"]) > float(ok["beta"]["strain_zz_mean"])
@@ -180,3 +181,20 @@ def test_bad_manifest_exits_with_status_2_through_the_cli(tmp_path, capsys):
     assert "manifest not found" in capsys.readouterr().err
     (tmp_path / "m.csv").write_text("subject,ee\nalpha,a.nii.gz\n")
     assert cli.main(["batch", str(tmp_path / "m.csv"), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_summary_row_carries_the_fine_step_and_the_suggested_hu_offset(tmp_path):
+    """An image-step run's row says which fine step ran and the HU offset between its CTs that the
+    fit would take (the calibration check of image_fit), so miscalibrated pairs stand out."""
+    stats = {c: {"mean": 0.1, "std": 0.01} for c in ("xx", "yy", "zz", "J")}
+    summary = {"mesh": {"nodes": 10, "tets": 20, "inverted_elements": 0},
+               "surface_error": {"hausdorff_mm": 1.0, "hausdorff_percent": 2.0, "hd95_mm": 0.5, "mean_mm": 0.1},
+               "strain": stats, "masks": {"volume_ratio": 1.3}, "options": {"fine": "image"},
+               "loads": {"fine_info": {"ei_offset_suggested_HU": -17.5}}}
+    case = batch.BatchCase("s1", tmp_path / "ee.nii.gz", tmp_path / "ei.nii.gz")
+    row = batch.summary_row(case, tmp_path / "s1", summary, batch.STATUS_OK, "", 1.0)
+    assert list(row) == list(batch.SUMMARY_COLUMNS)
+    assert row["fine"] == "image" and row["ei_offset_suggested_HU"] == -17.5
+    summary["options"]["fine"], summary["loads"]["fine_info"] = "pressure-field", {}
+    row = batch.summary_row(case, tmp_path / "s1", summary, batch.STATUS_OK, "", 1.0)
+    assert row["fine"] == "pressure-field" and row["ei_offset_suggested_HU"] is None
