@@ -347,7 +347,10 @@ class LungFERegWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                     self.ui.statusLabel.text = "Cancelled; no outputs were created."
                     return
                 outputCount = sum(1 for key in nodes if key not in ("result", "comparison"))
-                self.ui.statusLabel.text = f"Done: {outputCount} output nodes created."
+                from LungFERegLib import slicer_adapter
+
+                notes = slicer_adapter.run_notes(nodes["result"].summary) if "result" in nodes else []
+                self.ui.statusLabel.text = " ".join([f"Done: {outputCount} output nodes created.", *notes])
                 self.ui.progressBar.value = 100
         finally:
             self._running = False

@@ -349,6 +349,25 @@ def summary_to_table_columns(summary: dict) -> tuple[list[np.ndarray], list[str]
     return columns, ["Quantity", "Value", "Unit"]
 
 
+def run_notes(summary: dict) -> list[str]:
+    """What the user should read after a run, for the module's status line (the library logs these
+    as warnings, which a GUI user does not see): the HU offset between the CTs that the image step
+    would take, when it is beyond ``image_fit.OFFSET_WARNING_HU`` and was not fitted, and inverted
+    elements kept by ``allow_inverted``. Returns short sentences, possibly none."""
+    from .image_fit import OFFSET_WARNING_HU
+
+    notes = []
+    info = summary.get("loads", {}).get("fine_info") or {}
+    suggested = info.get("ei_offset_suggested_HU")
+    if suggested is not None and info.get("ei_offset_HU") is None and abs(suggested) > OFFSET_WARNING_HU:
+        notes.append(f"The EI CT reads {-suggested:+.0f} HU against the EE CT after the density change, which "
+                     "biases J; if the scans differ in scanner or protocol, tick 'Fit an HU offset between the CTs'.")
+    inverted = summary.get("mesh", {}).get("inverted_elements", 0)
+    if inverted:
+        notes.append(f"{inverted} elements are inverted (kept because inverted results were allowed).")
+    return notes
+
+
 # --- names ---------------------------------------------------------------------------------------
 
 def output_names(prefix: str = "LungFEReg", strain_outputs: Iterable[str] = STRAIN_OUTPUTS) -> dict[str, str]:

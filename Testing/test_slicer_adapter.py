@@ -317,3 +317,20 @@ def test_requirements_parsing_and_missing():
                                    'absent-dist-b>=1; python_version >= "3"\n')
     assert [name for name, _ in marked] == ["absent-dist-a", "absent-dist-b"]
     assert sa.missing_distributions(marked) == ['absent-dist-b>=1; python_version >= "3"']
+
+
+def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
+    from LungFERegLib.image_fit import OFFSET_WARNING_HU
+
+    def summary(suggested, fitted=None, inverted=0):
+        return {"loads": {"fine_info": {"ei_offset_suggested_HU": suggested, "ei_offset_HU": fitted}},
+                "mesh": {"inverted_elements": inverted}}
+
+    assert sa.run_notes(summary(0.5)) == []
+    assert sa.run_notes({"loads": {"fine_info": {}}, "mesh": {"inverted_elements": 0}}) == []  # no image step
+    (note,) = sa.run_notes(summary(-16.2))
+    assert "+16 HU" in note and "Fit an HU offset" in note
+    assert sa.run_notes(summary(-(OFFSET_WARNING_HU - 0.1))) == []
+    assert sa.run_notes(summary(-29.0, fitted=-29.0)) == []  # fitted: nothing left to advise
+    (note,) = sa.run_notes(summary(0.0, inverted=3))
+    assert note.startswith("3 elements are inverted")
