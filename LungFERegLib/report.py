@@ -85,7 +85,8 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
 
     boundary = result.boundary_nodes
     predicted = points[boundary] + result.displacement[boundary]
-    axes[2, 1].scatter(predicted[:, 0], predicted[:, 2], c=result.surface_distance_mm, s=2, cmap="magma")
+    coloured = axes[2, 1].scatter(predicted[:, 0], predicted[:, 2], c=result.surface_distance_mm, s=2, cmap="magma")
+    fig.colorbar(coloured, ax=axes[2, 1], shrink=0.8, label="mm")
     axes[2, 1].set_title("predicted EI surface coloured by distance to EI (mm)")
     axes[2, 1].set_aspect("equal")
 
