@@ -51,6 +51,9 @@ PARDISO_DIRECT_MAX_DOFS = 150_000
 #: tet). Small chunks also reuse their buffers: the phantom's 62 k-tet stiffness takes 0.7 s in
 #: chunks of 32 k on its first call in a process, 1.1-1.3 s in one chunk (fresh pages for 200 MB).
 ASSEMBLY_CHUNK = 32_000
+#: Chunks are summed in groups of about this many tets, one group's triplets at a time: a 1 M-tet
+#: stiffness then takes 19.7 s at 1.57 GB peak, where summing all chunks at once took 25 s, 3.55 GB.
+ASSEMBLY_GROUP_TETS = 250_000
 #: Threads of scikit-fem's form kernels (its ``nthreads``: the local-matrix entries are split
 #: between threads, and numpy releases the GIL inside them). Phantom stiffness, 62 k tets, 2 cores:
 #: 0.82 -> 0.65 s warm, 1.3 -> 0.7 s on the first call.
@@ -133,32 +136,44 @@ def _assemble(mesh: TetMesh, form, fields: dict[str, np.ndarray], chunk_size: in
     """Assemble a scikit-fem form over vector P1 with one quadrature point per tet, in element
     chunks. ``fields`` are per-element arrays with the element axis last, (..., m); each is passed
     to the form as a constant per element. Returns a csr_matrix (bilinear) or an array (linear).
-    The chunks' matrices are summed once at the end (their triplets concatenated), so the cost
-    stays linear in the number of chunks."""
+    The chunks' matrices are summed in groups of about ``ASSEMBLY_GROUP_TETS`` tets (their triplets
+    concatenated once per group), so that neither the cost nor the memory grows with the number of
+    chunks."""
     from skfem import Basis, ElementTetP1, ElementVector
 
     skmesh = _skfem_mesh(mesh)
     element = ElementVector(ElementTetP1())
     m = mesh.n_tets
     starts = range(0, m, chunk_size)
-    parts = []
+    group_chunks = max(1, ASSEMBLY_GROUP_TETS // chunk_size)
+    total, group = None, []
     for count, start in enumerate(starts):
         idx = np.arange(start, min(start + chunk_size, m))
         basis = Basis(skmesh, element, intorder=1, elements=idx, disable_doflocs=True)
         part = form.assemble(basis, **{name: value[..., idx, None] for name, value in fields.items()})
-        parts.append(part.tocoo() if sp.issparse(part) else part)
+        if not sp.issparse(part):
+            total = part if total is None else total + part
+        else:
+            group.append(part.tocoo())
+            if len(group) == group_chunks or count == len(starts) - 1:
+                summed = _sum_triplets(group)
+                total = summed if total is None else total + summed
+                group = []
         if progress is not None:
             progress((count + 1) / len(starts), what)
-    if not sp.issparse(parts[0]):
-        return np.sum(parts, axis=0)
-    if len(parts) == 1:
-        total = parts[0].tocsr()
-    else:
-        total = sp.coo_matrix((np.concatenate([p.data for p in parts]),
-                               (np.concatenate([p.row for p in parts]), np.concatenate([p.col for p in parts]))),
-                              shape=parts[0].shape).tocsr()
-    total.sum_duplicates()
+    if sp.issparse(total):
+        total = total.tocsr()
+        total.sum_duplicates()
     return total
+
+
+def _sum_triplets(parts: list[sp.coo_matrix]) -> sp.csr_matrix:
+    """The sum of COO matrices of one shape, as CSR: their triplets concatenated, summed once."""
+    if len(parts) == 1:
+        return parts[0].tocsr()
+    return sp.coo_matrix((np.concatenate([p.data for p in parts]),
+                          (np.concatenate([p.row for p in parts]), np.concatenate([p.col for p in parts]))),
+                         shape=parts[0].shape).tocsr()
 
 
 def elastic_energy(K: sp.spmatrix, u: np.ndarray) -> float:

@@ -183,6 +183,21 @@ def test_energy_of_affine_field_with_regional_stiffness():
     assert M.elastic_energy(K, u) == pytest.approx(expected, rel=1e-12)
 
 
+def test_chunked_assembly_in_several_groups_equals_one_chunk(monkeypatch):
+    """Chunks summed group by group (here 3 groups of 2 chunks and a remainder) give the matrix
+    of a single chunk, entry for entry, including the load vector's per-chunk sum."""
+    mesh = transformed(box_mesh((3, 3, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    rng = np.random.default_rng(5)
+    E = rng.uniform(0.5, 5.0, mesh.n_tets)
+    whole = M.assemble_stiffness(mesh, E, 0.3, chunk_size=mesh.n_tets)
+    monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 34)
+    chunk = max(1, mesh.n_tets // 7)
+    grouped = M.assemble_stiffness(mesh, E, 0.3, chunk_size=chunk)
+    assert -(-mesh.n_tets // chunk) > 2 * 2  # more chunks than two groups hold
+    assert abs(grouped - whole).max() <= 1e-12 * abs(whole).max()
+    assert grouped.nnz == whole.nnz
+
+
 def test_uniaxial_bar_is_exact():
     E, nu, sigma = 3.0, 0.35, 0.7
     length = np.array([2.0, 3.0, 5.0])
