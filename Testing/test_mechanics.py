@@ -377,6 +377,7 @@ def test_pardiso_cholesky_matches_superlu(mid_problem):
     scale = np.linalg.norm(expected)
     assert np.linalg.norm(chol.solve(loads, prescribed=prescribed) - expected) < 1e-10 * scale
     assert np.linalg.norm(chol.solve(loads[:, 1], prescribed=prescribed) - expected[:, 1]) < 1e-10 * scale
+    assert chol._lu.refinement_steps == 0  # PARDISO's default two refinement steps are not needed
     with pytest.raises(InputError, match="backend"):
         M.make_solver(K, fixed, method="direct", direct_backend="cholmod")
 
