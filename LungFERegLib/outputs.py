@@ -24,8 +24,8 @@ from .pipeline import RegistrationResult
 
 log = logging.getLogger(__name__)
 
-#: Threads writing the output volumes. Each holds one volume and its SimpleITK copy (0.7 GB on an
-#: 86 M-voxel grid), hence the cap.
+#: Threads writing the output meshes and volumes. Each volume writer holds one volume and its
+#: SimpleITK copy (0.7 GB on an 86 M-voxel grid), hence the cap.
 VOLUME_WRITERS = max(1, min(os.cpu_count() or 1, 4))
 
 
@@ -58,9 +58,11 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     """Write every file of the CLI contract into ``folder`` (which must exist); with
     export_suffixes (e.g. ".inp", ".msh") also mesh_ee<suffix> through meshio.
 
-    The volumes are written by ``VOLUME_WRITERS`` threads while this one writes the meshes and the
-    report: SimpleITK releases the GIL while it compresses, which is most of the output time on
-    a clinical grid (18 volumes of 86 M voxels: 16 s in one thread)."""
+    The meshes and the volumes are written by ``VOLUME_WRITERS`` threads while this one draws the
+    report: SimpleITK and VTK release the GIL while they compress, which is most of the output
+    time on a clinical grid (18 volumes of 86 M voxels: 16 s in one thread), and the report is
+    matplotlib's Python. Phantom outputs: 2.4 -> 1.7 s (median of 4) against the meshes written
+    first and the report after the volumes."""
     from . import report
 
     folder = Path(folder)
@@ -69,12 +71,13 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     def write_volume(name: str, build: Callable[[], np.ndarray], is_vector: bool) -> None:
         write_image(folder / name, build(), geometry, is_vector=is_vector)
 
-    with ThreadPoolExecutor(max_workers=VOLUME_WRITERS, thread_name_prefix="lungfereg-volume") as pool:
-        pending = [pool.submit(write_volume, *volume) for volume in _volumes(result)]
-        _write_meshes(result, folder, export_suffixes)  # should it fail, leaving waits for the writers
+    with ThreadPoolExecutor(max_workers=VOLUME_WRITERS, thread_name_prefix="lungfereg-writer") as pool:
+        pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
+        pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
+        # should the report fail, leaving the pool waits for the writers
+        report.write_report(result, folder / "report.png", extras=figure_extras)
         for job in pending:
-            job.result()  # re-raises the error of a failed volume
-    report.write_report(result, folder / "report.png", extras=figure_extras)
+            job.result()  # re-raises the error of a failed writer
     summary = dict(result.summary)
     summary["files"] = sorted({p.name for p in folder.iterdir()} | {"summary.json"})
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))

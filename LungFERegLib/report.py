@@ -60,9 +60,9 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
     for name in ("xx", "yy", "zz", "xy", "xz", "yz"):
         axes[1, 0].hist(result.grid_strain.inside_values(name), bins=60, histtype="step", label=f"ε_{name}")
     axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8)
-    axes[1, 1].hist(result.grid_strain.inside_values("J"), bins=60, color="tab:green")
+    axes[1, 1].hist(result.grid_strain.inside_values("J"), bins=60, histtype="stepfilled", color="tab:green")
     axes[1, 1].set_title("Jacobian J")
-    axes[1, 2].hist(result.surface_distance_mm, bins=60, color="tab:red")
+    axes[1, 2].hist(result.surface_distance_mm, bins=60, histtype="stepfilled", color="tab:red")
     err = result.summary["surface_error"]
     axes[1, 2].set_title(f"surface distance to EI (mm): HD {err['hausdorff_mm']:.2f} "
                          f"({err['hausdorff_percent']:.2f} %), HD95 {err['hd95_mm']:.2f}")

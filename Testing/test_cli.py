@@ -314,19 +314,24 @@ def test_overwrite_replaces_an_old_output_folder_atomically(phantom_dir, tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]  # no .old or .partial folder left
 
 
-def test_a_failed_volume_write_leaves_no_folder_and_exits_1(phantom_dir, tmp_path, monkeypatch, capsys):
-    """The volumes are written by a pool of threads: an error in one of them still reaches the
-    caller, after the others, and the partial folder is removed."""
-    from LungFERegLib import outputs
+@pytest.mark.parametrize("module, function, failing", [("outputs", "write_image", "strain_xy.nii.gz"),
+                                                       ("mesh_io", "write_vtu", "mesh_ei_predicted.vtu")])
+def test_a_failed_write_leaves_no_folder_and_exits_1(phantom_dir, tmp_path, monkeypatch, capsys, module, function,
+                                                     failing):
+    """The volumes and the meshes are written by a pool of threads while the report is drawn: an
+    error in one of them still reaches the caller, after the others, and the partial folder is
+    removed."""
+    from LungFERegLib import mesh_io, outputs
 
-    real = outputs.write_image
+    owner = {"outputs": outputs, "mesh_io": mesh_io}[module]
+    real = getattr(owner, function)
 
     def full_disk(path, *args, **kwargs):
-        if Path(path).name == "strain_xy.nii.gz":
+        if Path(path).name == failing:
             raise OSError(28, "No space left on device (simulated)")
         return real(path, *args, **kwargs)
 
-    monkeypatch.setattr(outputs, "write_image", full_disk)
+    monkeypatch.setattr(owner, function, full_disk)
     out = tmp_path / "R"
     assert main(run_args(phantom_dir, out, "--fine", "none")) == 1
     message = capsys.readouterr().err
