@@ -171,7 +171,7 @@ def _residual_jacobian(mesh: TetMesh, tet_of_voxel: np.ndarray, weights: np.ndar
     J_e N_a(X_v) dI/dx  (the image moves under the voxel)  +  (I + 1000) J_e F_e^-T grad N_a
     (the tet's volume change scales the density), for the four nodes a of e."""
     det = mechanics.determinant(deformation)
-    volume_term = np.einsum("mij,maj->mai", mechanics.cofactor(deformation), shape_gradients)  # J F^-T grad N
+    volume_term = np.matmul(shape_gradients, np.swapaxes(mechanics.cofactor(deformation), 1, 2))  # J F^-T grad N
     data = (det[tet_of_voxel][:, None, None] * weights[:, :, None] * gradient[:, None, :]
             + (value - AIR_HU)[:, None, None] * volume_term[tet_of_voxel])  # (v, 4, 3)
     nodes = mesh.tets[tet_of_voxel]
