@@ -29,8 +29,14 @@ LPS axes), keeps J_v and the surface correspondences fixed, and solves one spars
 (G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the
 mechanics: one factor per smoothing level (PARDISO's Cholesky, or a float32 SuperLU factor refined
 in float64), reused by the later iterations of that level, which only rebuild the right-hand side;
-the matrix keeps its sparsity between levels, so PARDISO analyses it once.
-Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm).
+successive nodal levels keep the matrix's sparsity, so PARDISO analyses it once.
+Multi-resolution: the images are smoothed with Gaussians of decreasing width (mm), and every level
+but the last solves for the displacements of control points on a regular grid 3 mesh sizes apart
+(du = B dv, B trilinear: ``trilinear_basis``; the Gauss–Newton matrix becomes B'HB, about 1/20 of
+the unknowns), as image registration refines a control-point grid. The blurred images of the
+first level carry no detail a finer grid would resolve; the last level has every node. On five
+phantoms this left r(eps_zz) and RMS(J) within 0.0001 and 0.001 of nodal unknowns at both levels
+and cut the step by 1-2 s (one full factorisation fewer; fine_methods.md).
 """
 
 from __future__ import annotations
@@ -122,6 +128,31 @@ def interpolation_matrix(n_nodes: int, tets: np.ndarray, tet_of_voxel: np.ndarra
     return sp.csr_matrix((weights.ravel(), (rows, tets[tet_of_voxel].ravel())), shape=(len(tet_of_voxel), n_nodes))
 
 
+def trilinear_basis(points_lps: np.ndarray, spacing_mm: float, fixed_nodes: np.ndarray
+                    ) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Sparse (3n, 3c) map B from the displacements of c control points on a regular grid (world
+    LPS axes, ``spacing_mm`` apart, covering the points (n, 3) LPS mm) to nodal displacements
+    (interleaved dofs) by trilinear interpolation, and the control points (c, 3) LPS mm. Rows of
+    ``fixed_nodes`` are zero (they do not move); control points that reach no free node are left
+    out."""
+    points = np.asarray(points_lps, dtype=float)
+    lo = points.min(axis=0)
+    shape = np.maximum(np.ceil((points.max(axis=0) - lo) / spacing_mm).astype(int) + 1, 2)
+    t = (points - lo) / spacing_mm
+    base = np.minimum(np.floor(t).astype(int), shape - 2)
+    frac = t - base
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])  # (8, 3)
+    weight = np.prod(np.where(corners[None], frac[:, None], 1.0 - frac[:, None]), axis=2)  # (n, 8)
+    columns = np.ravel_multi_index(tuple((base[:, None, :] + corners[None]).transpose(2, 0, 1)), tuple(shape))
+    weight[np.asarray(fixed_nodes)] = 0.0
+    n = len(points)
+    nodal = sp.csr_matrix((weight.ravel(), (np.repeat(np.arange(n), 8), columns.ravel())),
+                          shape=(n, int(np.prod(shape))))
+    used = np.flatnonzero(np.asarray(abs(nodal).sum(axis=0)).ravel() > 0)
+    controls = lo + spacing_mm * np.stack(np.unravel_index(used, tuple(shape)), axis=1)
+    return sp.kron(nodal[:, used], sp.eye(3), format="csr"), controls
+
+
 def _lung_depth(lung: np.ndarray, lung_geometry: ImageGeometry, flat: np.ndarray,
                 grid: ImageGeometry) -> np.ndarray:
     """Depth below the lung boundary (mm, 0 outside) at the voxels ``flat`` of ``grid``: the
@@ -180,6 +211,16 @@ def _residual_jacobian(mesh: TetMesh, tet_of_voxel: np.ndarray, weights: np.ndar
     return sp.csr_matrix((data.ravel(), (rows, cols)), shape=(len(tet_of_voxel), 3 * mesh.n_nodes))
 
 
+class _ProjectedSolver:
+    """Solves the Gauss–Newton system restricted to du = B dv (B: ``trilinear_basis``)."""
+
+    def __init__(self, reduced, basis: sp.csr_matrix) -> None:
+        self.reduced, self.basis = reduced, basis
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        return self.basis @ self.reduced.solve(self.basis.T @ rhs)
+
+
 def fine_image(
     stiffness: sp.spmatrix,
     mesh: TetMesh,
@@ -206,6 +247,7 @@ def fine_image(
     ee_lung_geometry: ImageGeometry | None = None,
     motion_margin_mm: float = 10.0,
     fit_offset: bool = False,
+    coarse_grid: float | None = 3.0,
 ) -> FitResult:
     """Gauss–Newton image registration of the EE mesh regularised by its FE stiffness (see module
     docstring), with Huber-weighted intensity residuals and a backtracking line search on the total
@@ -229,6 +271,8 @@ def fine_image(
     an EI CT 30 HU brighter gives RMS(J) 0.118 without it and 0.044 with it (seed 0). Either way
     ``ei_offset_suggested_HU`` reports the offset the fit would take at the end (``_best_shift``),
     and a warning suggests the option beyond ``OFFSET_WARNING_HU``.
+    coarse_grid: control-point spacing, in mesh sizes, of the unknowns of every level but the
+    last (see the module docstring); None: the nodal displacements at every level.
     iterations_per_level: one count for every level, or one per level. (5, 4): on five phantoms
     (seeds 0-2, oblique and RAS grids) a fifth iteration at the finest level changed the
     intensity RMS by less than 0.1 HU and left RMS(J) equal or up to 0.0012 worse, so it is not run.
@@ -240,6 +284,8 @@ def fine_image(
               else tuple(iterations_per_level))
     if len(counts) != len(levels_mm):
         raise ValueError(f"{len(counts)} iteration counts for {len(levels_mm)} smoothing levels {levels_mm}")
+    grid_mm = None if coarse_grid is None else coarse_grid * mesh_size_mm
+    bases = (grid_mm,) * (len(levels_mm) - 1) + (None,)  # the last level: the nodes themselves
     flat, tet_of_voxel, weights = locate_inside(mesh, ee_geometry)
     keep = _lung_depth(ee_lung, ee_lung_geometry or ee_geometry, flat, ee_geometry) > boundary_margin_mm
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]
@@ -283,7 +329,10 @@ def fine_image(
     step = 0
     solver = None
     offset = 0.0
-    for sigma, count in zip(levels_mm, counts):
+    level_unknowns = []
+    for sigma, count, spacing in zip(levels_mm, counts, bases):
+        basis, controls = (None, None) if spacing is None else trilinear_basis(mesh.points, spacing, fixed_nodes)
+        level_unknowns.append(3 * n - len(fixed_dofs) if basis is None else basis.shape[1])
         fixed_image = smoothed(ee_ct, ee_geometry, sigma)
         moving_image = smoothed(ei_ct, ei_geometry, sigma)
         reference = fixed_image[k, j, i] - AIR_HU  # at the voxel centres themselves: no interpolation
@@ -321,7 +370,21 @@ def fine_image(
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
-            if iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
+            if iteration == 0 and basis is not None:  # the level's unknowns: control points
+                system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
+                          + surface_weight * spring_matrix).tocsr()
+                projected = (basis.T @ system @ basis).tocsr()
+                # control-point combinations that move no node (sparsely filled boundary cells)
+                # are singular directions: a ridge of 1e-9 of the mean diagonal pins them at 0
+                projected = projected + sp.identity(projected.shape[0]) * (1e-9 * projected.diagonal().mean())
+                reduced = mechanics.make_solver(projected.tocsr(), np.zeros(0, dtype=int), method=method,
+                                                points=controls)
+                level_solver = _ProjectedSolver(reduced, basis)
+                if fit_offset:
+                    coupling = weighted.T @ volume_ratio
+                    coupled = level_solver.solve(coupling)
+                    schur = float(np.sum(robust * volume_ratio**2) - coupling @ coupled)
+            elif iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
                 system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
                           + surface_weight * spring_matrix).tocsr()
                 if solver is None:
@@ -329,11 +392,12 @@ def fine_image(
                                                    single_precision=True)
                 else:  # same sparsity as the last level's: PARDISO keeps its symbolic analysis
                     solver.refactor(system)
+                level_solver = solver
                 if fit_offset:  # the offset's row and column of the Gauss-Newton matrix, frozen likewise
                     coupling = weighted.T @ volume_ratio  # d r / d offset = J per voxel
                     coupled = solver.solve(coupling)
                     schur = float(np.sum(robust * volume_ratio**2) - coupling @ coupled)
-            du = solver.solve(rhs)
+            du = level_solver.solve(rhs)
             shift = 0.0
             if fit_offset:  # the bordered system [[H, c], [c', e]] by its Schur complement
                 shift = (-float(np.sum(robust * volume_ratio * residual)) - coupling @ du) / schur
@@ -352,8 +416,8 @@ def fine_image(
                 progress(step / total, f"image level {sigma:g} mm: intensity rms {image_rms[-1]:.1f} HU")
         history.append(image_rms[-1])
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
-            "beta": beta, "image_rms_HU": image_rms, "n_voxels": int(flat.size),
-            "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),
+            "beta": beta, "image_rms_HU": image_rms, "coarse_grid_mm": grid_mm, "level_unknowns": level_unknowns,
+            "n_voxels": int(flat.size), "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),
             "ei_ct_crop_size": list(ei_geometry.size), "ei_offset_HU": offset if fit_offset else None,
             "ei_offset_suggested_HU": offset + _best_shift(state, threshold)}
     _warn_about_calibration(info["ei_offset_suggested_HU"], fit_offset)

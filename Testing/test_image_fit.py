@@ -61,6 +61,26 @@ def test_interior_faces_pair_every_shared_face_once():
     assert len(np.unique(np.sort(faces, axis=1), axis=0)) == len(faces)
 
 
+def test_trilinear_basis_reproduces_affine_fields_and_holds_fixed_nodes():
+    """The coarse level's control-point grid (world LPS axes) interpolates any affine field exactly
+    at the free nodes of an oblique, irregular point cloud, and moves no fixed node."""
+    from LungFERegLib.image_fit import trilinear_basis
+
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1.0, 1.0, (400, 3)) * [12.0, 7.0, 20.0] @ rotation((1.0, 2.0, 0.5), 0.7).T + 30.0
+    fixed = np.flatnonzero(points[:, 2] < np.percentile(points[:, 2], 5))
+    basis, controls = trilinear_basis(points, 4.0, fixed)
+    assert basis.shape == (3 * len(points), 3 * len(controls))
+    gradient, shift = rng.normal(size=(3, 3)), rng.normal(size=3)
+    nodal = basis @ (controls @ gradient.T + shift).ravel()
+    free = np.setdiff1d(np.arange(len(points)), fixed)
+    np.testing.assert_allclose(nodal.reshape(-1, 3)[free], points[free] @ gradient.T + shift, atol=1e-9)
+    assert np.all(nodal.reshape(-1, 3)[fixed] == 0.0)
+    assert np.all(np.asarray(abs(basis).sum(axis=0)).ravel() > 0)  # every control point moves a node
+    steps = (controls - controls.min(axis=0)) / 4.0  # on a grid 4 mm apart along x, y, z
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+
+
 # ----------------------------------------------------------------------------- the image step
 
 RADII = np.array([13.0, 11.0, 17.0])  # mm, ellipsoid semi-axes in its own frame
@@ -151,6 +171,29 @@ def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
     counts = image.summary["loads"]["fine_info"]["iterations_per_level"]
     assert counts == [5, 4] and len(intensity_rms) == sum(counts)  # one entry per Gauss-Newton step
+
+
+def test_the_coarse_level_on_a_control_grid_matches_nodal_unknowns(affine_case, image_run, monkeypatch):
+    """The first level solves for control-point displacements (a grid 3 mesh sizes apart) instead
+    of every node; with nodal unknowns at both levels the fit recovers the same constant strain."""
+    import functools
+
+    from LungFERegLib import image_fit
+
+    info = image_run.summary["loads"]["fine_info"]
+    assert info["coarse_grid_mm"] == pytest.approx(3.0 * image_run.summary["options"]["mesh_size_mm"])
+    coarse_dofs, nodal_dofs = info["level_unknowns"]
+    assert 0 < coarse_dofs < nodal_dofs / 5
+    monkeypatch.setattr(image_fit, "fine_image", functools.partial(image_fit.fine_image, coarse_grid=None))
+    nodal = _register(affine_case, "image")
+    assert nodal.summary["loads"]["fine_info"]["level_unknowns"] == [nodal_dofs, nodal_dofs]
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    truth = strain_measures(AFFINE - np.eye(3))
+    deep = _deep_lung(nodal, ee_mask, geometry)
+    rms = {name: float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth["J"]) ** 2)))
+           for name, result in (("grid", image_run), ("nodal", nodal))}
+    assert rms["grid"] < 0.03 and rms["nodal"] < 0.03, rms
+    assert abs(rms["grid"] - rms["nodal"]) < 0.01, rms
 
 
 def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image_run, monkeypatch):

@@ -262,6 +262,7 @@ def niftyreg_bin() -> Path | None:
         pass
     repo = Path(__file__).resolve().parents[1]
     candidates += [Path(p) for p in glob.glob(str(repo.parent / "niftyreg-venv/lib/python*/site-packages/niftyreg/bin"))]
+    candidates.append(repo.parent / "niftyreg-venv" / "bin")  # where other builds of the package put the tools
     for c in candidates:
         if (c / "reg_transform").exists() and (c / "reg_f3d").exists():
             return c

@@ -71,7 +71,9 @@ def find_niftyreg(venv: Path) -> Path | None:
         candidates.append(Path(os.environ["NIFTYREG_BIN"]))
     if shutil.which("reg_f3d"):
         candidates.append(Path(shutil.which("reg_f3d")).parent)
+    # where pip puts the tools: the package's bin/ in some builds, the environment's bin/ in others
     candidates += [Path(p) for p in glob.glob(str(venv / "lib/python*/site-packages/niftyreg/bin"))]
+    candidates.append(venv / "bin")
     for c in candidates:
         if (c / "reg_f3d").exists() and (c / "reg_transform").exists():
             return c
