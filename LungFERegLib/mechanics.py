@@ -589,8 +589,9 @@ def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:
     with A_f the face area, h_f the distance between the two tet centroids and V the mesh volume:
     a discrete H2 seminorm (continuous interior penalty) in units of strain^2, which is zero for
     any affine u, about mean |grad u|^2 for element-scale noise and O(h^2 |D^2 u|^2) for smooth u.
-    For continuous P1 fields only the normal derivative jumps, so each face gives three rows,
-    (grad_a u - grad_b u) n_f, over the five nodes of its two tets."""
+    For continuous P1 fields only the normal derivative jumps, so each face gives one row per
+    displacement component, (grad_a u - grad_b u) n_f, over the five nodes of its two tets; the
+    components do not mix, so P is the scalar penalty times the 3x3 identity per node pair."""
     faces, left, right = interior_faces(mesh.tets)
     p = mesh.points
     normal = np.cross(p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]])
@@ -603,13 +604,10 @@ def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:
     coef = np.concatenate([np.einsum("fid,fd->fi", g[left], normal),
                            -np.einsum("fid,fd->fi", g[right], normal)], axis=1)  # (f, 8)
     nodes = np.concatenate([mesh.tets[left], mesh.tets[right]], axis=1)  # (f, 8)
-    n_faces = len(faces)
-    rows = (3 * np.arange(n_faces)[:, None, None] + np.arange(3)[None, :, None]) * np.ones((1, 1, 8), int)
-    cols = 3 * nodes[:, None, :] + np.arange(3)[None, :, None]
-    data = np.broadcast_to(coef[:, None, :], rows.shape)
-    jump = sp.csr_matrix((data.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n_faces, 3 * mesh.n_nodes))
-    weight = np.repeat(area * distance / volume, 3)
-    return (jump.T @ jump.multiply(weight[:, None])).tocsr()
+    rows = np.repeat(np.arange(len(faces)), 8)
+    jump = sp.csr_matrix((coef.ravel(), (rows, nodes.ravel())), shape=(len(faces), mesh.n_nodes))
+    scalar = jump.T @ jump.multiply((area * distance / volume)[:, None])  # (n, n), one component
+    return sp.kron(scalar, sp.identity(3), format="csr")  # interleaved dofs: 3 a + component
 
 
 # --------------------------------------------------------------------------------------------
