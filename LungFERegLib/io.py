@@ -8,8 +8,10 @@ complete.
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
+import socket
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +21,10 @@ import numpy as np
 import SimpleITK as sitk
 
 from .geometry import ImageGeometry
+
+log = logging.getLogger(__name__)
+#: File in a temporary output folder naming the process that writes it ("host pid").
+OWNER_FILE = ".lungfereg-owner"
 
 IMAGE_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
 
@@ -125,16 +131,56 @@ def prepare_output_folder(out_dir: str | os.PathLike, overwrite: bool, inputs: l
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
         raise InputError(f"{out_dir}: output folder exists and is not empty; choose another --out or pass --overwrite")
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    remove_abandoned_folders(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    (tmp / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
+    return tmp
+
+
+def _process_is_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: existence check only
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OSError):
+        return False  # exists (another user's), or cannot tell: keep the folder
+    return False
+
+
+def remove_abandoned_folders(out_dir: Path) -> list[Path]:
+    """Remove the hidden temporary siblings of out_dir (``.NAME.partial-*``, ``.NAME.old-*``) left
+    by runs that were killed (SIGKILL, out of memory, power loss) before they could clean up: only
+    those whose writing process, named in their owner file, is no longer running on this host.
+    Folders of live runs, of other hosts (a shared disk) or without an owner file are left alone.
+    Returns the folders removed."""
+    removed = []
+    host = socket.gethostname()
+    for folder in sorted(out_dir.parent.glob(f".{out_dir.name}.partial-*")) + sorted(
+            out_dir.parent.glob(f".{out_dir.name}.old-*")):
+        try:
+            owner_host, pid = (folder / OWNER_FILE).read_text().split()
+            abandoned = owner_host == host and _process_is_gone(int(pid))
+        except (OSError, ValueError):
+            continue
+        if abandoned:
+            log.info("removing %s, left by process %s that no longer runs", folder, pid)
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
 
 
 def commit_output_folder(tmp_dir: Path, out_dir: str | os.PathLike) -> Path:
-    """Move a completed temporary folder into place (an old out_dir is replaced last)."""
+    """Move a completed temporary folder into place (an old out_dir is replaced last). The owner
+    file goes; an old out_dir being replaced gets one, so that a kill between the two renames
+    leaves a folder the next run can remove."""
     out_dir = Path(out_dir).resolve()
     old = None
+    (Path(tmp_dir) / OWNER_FILE).unlink(missing_ok=True)
     if out_dir.exists():
         old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
         out_dir.rename(old)
+        if old.is_dir():
+            (old / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
     Path(tmp_dir).rename(out_dir)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import mesh_io
 from .geometry import TENSOR_COMPONENTS
-from .io import write_image
+from .io import OWNER_FILE, write_image
 from .mesh import TetMesh, boundary_facets
 from .pipeline import RegistrationResult
 
@@ -79,7 +79,7 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
         for job in pending:
             job.result()  # re-raises the error of a failed writer
     summary = dict(result.summary)
-    summary["files"] = sorted({p.name for p in folder.iterdir()} | {"summary.json"})
+    summary["files"] = sorted({p.name for p in folder.iterdir() if p.name != OWNER_FILE} | {"summary.json"})
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
 
 

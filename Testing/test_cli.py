@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import subprocess
 import sys
@@ -312,6 +313,34 @@ def test_overwrite_replaces_an_old_output_folder_atomically(phantom_dir, tmp_pat
     new = json.loads((out / "summary.json").read_text())
     assert new["options"]["fine"] == "none" and new["mesh"]["tets"] == summary["mesh"]["tets"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]  # no .old or .partial folder left
+
+
+def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_path):
+    """A run killed outright (SIGKILL, the out-of-memory killer) cannot clean up its hidden
+    temporary folder; the next run to the same --out removes it, and only it: not a live run's,
+    another host's, or one without an owner file."""
+    import signal
+    import socket
+
+    from LungFERegLib.io import OWNER_FILE
+
+    out = tmp_path / "R"
+    code = ("import os, sys\nfrom LungFERegLib.io import prepare_output_folder\n"
+            "tmp = prepare_output_folder(sys.argv[1], False, [])\n"
+            "(tmp / 'strain_zz.nii.gz').write_bytes(b'half written')\n"
+            "os.kill(os.getpid(), 9)\n")
+    assert subprocess.run([sys.executable, "-c", code, str(out)]).returncode == -signal.SIGKILL
+    assert len(list(tmp_path.glob(".R.partial-*"))) == 1
+    kept = {".R.partial-live": f"{socket.gethostname()} {os.getpid()}\n", ".R.partial-foreign": "elsewhere 1\n",
+            ".R.partial-unowned": None}
+    for name, owner in kept.items():
+        (tmp_path / name).mkdir()
+        if owner is not None:
+            (tmp_path / name / OWNER_FILE).write_text(owner)
+    assert main(run_args(phantom_dir, out, "--fine", "none")) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["R", *kept])
+    assert not (out / OWNER_FILE).exists()
+    assert OWNER_FILE not in json.loads((out / "summary.json").read_text())["files"]
 
 
 @pytest.mark.parametrize("module, function, failing", [("outputs", "write_image", "strain_xy.nii.gz"),
