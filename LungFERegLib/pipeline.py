@@ -7,12 +7,13 @@ stage. Inputs and outputs are plain data: boolean masks (k, j, i) with their LPS
 
 from __future__ import annotations
 
+import functools
+import logging
+import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
-import logging
-import time
 
 from . import distance, fitting, masks, mechanics, meshing, pardiso, regions, resample, surfaces
 from .geometry import TENSOR_COMPONENTS, ImageGeometry
@@ -246,6 +247,23 @@ def _grid_statistics(grid_strain: resample.GriddedCellFields) -> dict:
     return {name: {"mean": float(v.mean()), "std": float(v.std())} for name, v in values.items()}
 
 
+def _openblas_on_one_thread(function):
+    """Run ``function`` with OpenBLAS (numpy's and scipy's BLAS) limited to one thread, restored
+    after. Our dense algebra is batched 3x3 work that gains nothing from threads, while idle
+    OpenBLAS threads spin and take cores from MKL PARDISO's factorisations and the writer
+    threads (DESIGN: Jacobi-CG on 100 k tets 14-20 s with two OpenBLAS threads, 1.1-1.6 s with
+    one). MKL and OpenMP keep their threads."""
+    @functools.wraps(function)
+    def limited(*args, **kwargs):
+        from threadpoolctl import ThreadpoolController
+
+        with ThreadpoolController().select(internal_api="openblas").limit(limits=1):
+            return function(*args, **kwargs)
+
+    return limited
+
+
+@_openblas_on_one_thread
 def register(
     ee_mask: np.ndarray,
     ee_geometry: ImageGeometry,

@@ -308,6 +308,33 @@ def test_cancel_from_the_callback_stops_register(cases, stage):
     assert not any(m.startswith(s.replace("_", " ")) for m in seen for s in later)
 
 
+def test_openblas_runs_on_one_thread_inside_register_and_is_restored(cases):
+    """Idle OpenBLAS threads spin and take cores from PARDISO: register() limits them to one
+    for its duration (also when it stops with an exception) and gives the caller's setting back."""
+    from threadpoolctl import ThreadpoolController, threadpool_info
+
+    def openblas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["internal_api"] == "openblas"}
+
+    if not openblas_threads():
+        pytest.skip("this numpy does not use OpenBLAS")
+    case = cases("lps")
+    seen: list[set[int]] = []
+
+    def probe(fraction: float, message: str) -> None:
+        seen.append(openblas_threads())
+        if message.startswith("coarse fit"):
+            raise Cancelled("enough")
+
+    with ThreadpoolController().select(internal_api="openblas").limit(limits=2):
+        with pytest.raises(Cancelled):
+            pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                              RegistrationOptions(mesh_size_mm=COARSE, fine="none"),
+                              fixed_mask=case.fixed_mask, progress=probe)
+        assert openblas_threads() == {2}
+    assert seen and all(threads == {1} for threads in seen), seen
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
