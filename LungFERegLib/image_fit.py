@@ -144,7 +144,7 @@ def trilinear_basis(points_lps: np.ndarray, spacing_mm: float, fixed_nodes: np.n
     corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])  # (8, 3)
     weight = np.prod(np.where(corners[None], frac[:, None], 1.0 - frac[:, None]), axis=2)  # (n, 8)
     columns = np.ravel_multi_index(tuple((base[:, None, :] + corners[None]).transpose(2, 0, 1)), tuple(shape))
-    weight[np.asarray(fixed_nodes)] = 0.0
+    weight[np.asarray(fixed_nodes, dtype=np.intp)] = 0.0
     n = len(points)
     nodal = sp.csr_matrix((weight.ravel(), (np.repeat(np.arange(n), 8), columns.ravel())),
                           shape=(n, int(np.prod(shape))))
@@ -284,6 +284,8 @@ def fine_image(
               else tuple(iterations_per_level))
     if len(counts) != len(levels_mm):
         raise ValueError(f"{len(counts)} iteration counts for {len(levels_mm)} smoothing levels {levels_mm}")
+    if coarse_grid is not None and not coarse_grid > 0:
+        raise ValueError(f"coarse_grid must be a positive number of mesh sizes or None (got {coarse_grid})")
     grid_mm = None if coarse_grid is None else coarse_grid * mesh_size_mm
     bases = (grid_mm,) * (len(levels_mm) - 1) + (None,)  # the last level: the nodes themselves
     flat, tet_of_voxel, weights = locate_inside(mesh, ee_geometry)
@@ -375,9 +377,11 @@ def fine_image(
                           + surface_weight * spring_matrix).tocsr()
                 projected = (basis.T @ system @ basis).tocsr()
                 # control-point combinations that move no node (sparsely filled boundary cells)
-                # are singular directions: a ridge of 1e-9 of the mean diagonal pins them at 0
+                # are singular directions: a ridge of 1e-9 of the mean diagonal pins them at 0.
+                # That leaves the matrix too ill-conditioned for AMG-CG (hundreds of iterations),
+                # and it has 1/20 of the unknowns: always a direct factor.
                 projected = projected + sp.identity(projected.shape[0]) * (1e-9 * projected.diagonal().mean())
-                reduced = mechanics.make_solver(projected.tocsr(), np.zeros(0, dtype=int), method=method,
+                reduced = mechanics.make_solver(projected.tocsr(), np.zeros(0, dtype=int), method="direct",
                                                 points=controls)
                 level_solver = _ProjectedSolver(reduced, basis)
                 if fit_offset:

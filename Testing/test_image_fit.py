@@ -184,6 +184,9 @@ def test_the_coarse_level_on_a_control_grid_matches_nodal_unknowns(affine_case, 
     assert info["coarse_grid_mm"] == pytest.approx(3.0 * image_run.summary["options"]["mesh_size_mm"])
     coarse_dofs, nodal_dofs = info["level_unknowns"]
     assert 0 < coarse_dofs < nodal_dofs / 5
+    first = info["iterations_per_level"][0]
+    rms_start, rms_level_end = info["image_rms_HU"][0], info["image_rms_HU"][first - 1]
+    assert rms_level_end < 0.9 * rms_start, info["image_rms_HU"]  # the control-grid steps do the work
     monkeypatch.setattr(image_fit, "fine_image", functools.partial(image_fit.fine_image, coarse_grid=None))
     nodal = _register(affine_case, "image")
     assert nodal.summary["loads"]["fine_info"]["level_unknowns"] == [nodal_dofs, nodal_dofs]
@@ -273,8 +276,11 @@ def test_an_ei_ct_that_misses_the_lung_is_an_input_error(affine_case):
                           ei_ct_geometry=elsewhere)
 
 
-def test_iteration_counts_must_match_the_levels():
+def test_iteration_counts_and_the_coarse_grid_are_checked():
     from LungFERegLib.image_fit import fine_image
 
     with pytest.raises(ValueError, match="3 iteration counts for 2 smoothing levels"):
         fine_image(*[None] * 13, levels_mm=(1.5, 0.5), iterations_per_level=(4, 3, 2))
+    for spacing in (0.0, -3.0):
+        with pytest.raises(ValueError, match="coarse_grid must be a positive"):
+            fine_image(*[None] * 13, coarse_grid=spacing)
