@@ -77,14 +77,16 @@ def _not_positive_definite(error: Exception) -> RuntimeError:
                         "check that every mesh component is anchored (mechanics.check_anchored)")
 
 
-#: PARDISO's settings (iparm, 1-based: value) for our SPD systems, given explicitly (iparm(1) = 1).
-#: Its defaults (iparm(1) = 0) are the same but for iparm(8) = 2: two steps of iterative
-#: refinement in every solve, each a further solve and product with A. On a Cholesky factor in
-#: float64 they change nothing that matters (phantom image step, 39 k dofs: relative residual
-#: 1.7e-13 with them, 2.9e-13 without) and triple the solve (0.064 -> 0.020 s).
-#: 2: METIS nested dissection (PARDISO's default order); 8: no iterative refinement (PARDISO
-#: refines only after perturbed pivots, which a Cholesky factor does not make).
-SETTINGS = {1: 1, 2: 2, 8: 0}
+#: PARDISO's settings (iparm, 1-based: value) for our SPD systems, given explicitly (iparm(1) = 1;
+#: every other iparm is 0). Its defaults for matrix type 2 (iparm(1) = 0; MKL writes them back)
+#: are the same but for iparm(8) = 2: two steps of iterative refinement in every solve, each a
+#: further solve and product with A. On a Cholesky factor in float64 they change nothing that
+#: matters (phantom image step, 39 k dofs: relative residual 1.7e-13 with them, 2.9e-13 without)
+#: and triple the solve (0.064 -> 0.020 s).
+#: 2: 3 = the OpenMP nested dissection PARDISO chooses by default (analysis 0.34 s against 0.51 s
+#: with serial METIS, 2, on the phantom stiffness); 8: 0 = refine only after perturbed pivots,
+#: which a Cholesky factor does not make.
+SETTINGS = {1: 1, 2: 3, 8: 0}
 
 #: The pypardiso internals ``CholeskyFactor.refactor`` needs to run PARDISO's phase 22 alone.
 _PHASE_22_INTERNALS = ("set_phase", "_call_pardiso", "_hash_csr_matrix", "size_limit_storage", "factorized_A")
