@@ -8,6 +8,7 @@ complete.
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
 import shutil
@@ -138,6 +139,10 @@ def prepare_output_folder(out_dir: str | os.PathLike, overwrite: bool, inputs: l
 
 
 def _process_is_gone(pid: int) -> bool:
+    """True only when no process ``pid`` exists on this machine (POSIX). On Windows signal 0 would
+    be a Ctrl+C event to the console, so nothing is ever declared gone there."""
+    if os.name == "nt":
+        return False
     try:
         os.kill(pid, 0)  # signal 0: existence check only
     except ProcessLookupError:
@@ -148,15 +153,16 @@ def _process_is_gone(pid: int) -> bool:
 
 
 def remove_abandoned_folders(out_dir: Path) -> list[Path]:
-    """Remove the hidden temporary siblings of out_dir (``.NAME.partial-*``, ``.NAME.old-*``) left
-    by runs that were killed (SIGKILL, out of memory, power loss) before they could clean up: only
-    those whose writing process, named in their owner file, is no longer running on this host.
-    Folders of live runs, of other hosts (a shared disk) or without an owner file are left alone.
-    Returns the folders removed."""
+    """Remove the hidden temporary siblings ``.NAME.partial-*`` of out_dir left by runs that were
+    killed (SIGKILL, out of memory, power loss) before they could clean up: only those whose
+    writing process, named in their owner file, no longer runs on this host (POSIX; nothing is
+    removed on Windows). Folders of live runs, of other hosts (a shared disk) or without an owner
+    file are left alone, and so is a ``.NAME.old-*`` folder (complete earlier results, kept by a
+    kill during the final renames). Hosts that share a name but not a process table (containers)
+    should not write into one output folder at once. Returns the folders removed."""
     removed = []
     host = socket.gethostname()
-    for folder in sorted(out_dir.parent.glob(f".{out_dir.name}.partial-*")) + sorted(
-            out_dir.parent.glob(f".{out_dir.name}.old-*")):
+    for folder in sorted(out_dir.parent.glob(f".{glob.escape(out_dir.name)}.partial-*")):
         try:
             owner_host, pid = (folder / OWNER_FILE).read_text().split()
             abandoned = owner_host == host and _process_is_gone(int(pid))
@@ -170,18 +176,20 @@ def remove_abandoned_folders(out_dir: Path) -> list[Path]:
 
 
 def commit_output_folder(tmp_dir: Path, out_dir: str | os.PathLike) -> Path:
-    """Move a completed temporary folder into place (an old out_dir is replaced last). The owner
-    file goes; an old out_dir being replaced gets one, so that a kill between the two renames
-    leaves a folder the next run can remove."""
+    """Move a completed temporary folder into place (an old out_dir is replaced last, and put
+    back should the move fail). The owner file goes once the new folder is in place."""
     out_dir = Path(out_dir).resolve()
     old = None
-    (Path(tmp_dir) / OWNER_FILE).unlink(missing_ok=True)
     if out_dir.exists():
         old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
         out_dir.rename(old)
-        if old.is_dir():
-            (old / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
-    Path(tmp_dir).rename(out_dir)
+    try:
+        Path(tmp_dir).rename(out_dir)
+    except BaseException:
+        if old is not None and not out_dir.exists():
+            old.rename(out_dir)  # the earlier results stay where they were
+        raise
+    (out_dir / OWNER_FILE).unlink(missing_ok=True)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     return out_dir

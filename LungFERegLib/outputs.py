@@ -74,8 +74,12 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     with ThreadPoolExecutor(max_workers=VOLUME_WRITERS, thread_name_prefix="lungfereg-writer") as pool:
         pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
         pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
-        # should the report fail, leaving the pool waits for the writers
-        report.write_report(result, folder / "report.png", extras=figure_extras)
+        try:
+            report.write_report(result, folder / "report.png", extras=figure_extras)
+        except BaseException:
+            for job in pending:
+                job.cancel()  # the writers not yet started; leaving the pool waits for the others
+            raise
         for job in pending:
             job.result()  # re-raises the error of a failed writer
     summary = dict(result.summary)

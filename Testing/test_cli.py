@@ -315,6 +315,7 @@ def test_overwrite_replaces_an_old_output_folder_atomically(phantom_dir, tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]  # no .old or .partial folder left
 
 
+@pytest.mark.skipif(os.name == "nt", reason="abandoned folders are detected by POSIX process ids only")
 def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_path):
     """A run killed outright (SIGKILL, the out-of-memory killer) cannot clean up its hidden
     temporary folder; the next run to the same --out removes it, and only it: not a live run's,
@@ -341,6 +342,35 @@ def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["R", *kept])
     assert not (out / OWNER_FILE).exists()
     assert OWNER_FILE not in json.loads((out / "summary.json").read_text())["files"]
+
+
+def test_a_failed_final_rename_puts_the_earlier_results_back(tmp_path, monkeypatch):
+    """commit_output_folder moves an existing --out aside before moving the new folder in; when
+    that second rename fails the earlier results go back in place, and nothing is marked for
+    removal."""
+    from LungFERegLib.io import OWNER_FILE, commit_output_folder, prepare_output_folder
+
+    out = tmp_path / "R"
+    out.mkdir()
+    (out / "summary.json").write_text("earlier results")
+    tmp = prepare_output_folder(out, True, [])
+    (tmp / "summary.json").write_text("new results")
+    real_rename = Path.rename
+
+    def failing(self, target):
+        if Path(self) == tmp:
+            raise OSError(16, "Device or resource busy (simulated)")
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", failing)
+    with pytest.raises(OSError, match="simulated"):
+        commit_output_folder(tmp, out)
+    monkeypatch.setattr(Path, "rename", real_rename)
+    assert (out / "summary.json").read_text() == "earlier results" and not (out / OWNER_FILE).exists()
+    assert not list(tmp_path.glob(".R.old-*"))
+    commit_output_folder(tmp, out)
+    assert (out / "summary.json").read_text() == "new results" and not (out / OWNER_FILE).exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["R"]
 
 
 @pytest.mark.parametrize("module, function, failing", [("outputs", "write_image", "strain_xy.nii.gz"),
