@@ -184,18 +184,28 @@ def test_energy_of_affine_field_with_regional_stiffness():
 
 
 def test_chunked_assembly_in_several_groups_equals_one_chunk(monkeypatch):
-    """Chunks summed group by group (here 3 groups of 2 chunks and a remainder) give the matrix
-    of a single chunk, entry for entry, including the load vector's per-chunk sum."""
+    """Chunks summed group by group (full groups of 2 chunks and a remainder group of 1) give the
+    single chunk's stiffness entry for entry, and the single chunk's vector for a linear form
+    (the neo-Hookean residual of an affine deformation)."""
     mesh = transformed(box_mesh((3, 3, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    m = mesh.n_tets
     rng = np.random.default_rng(5)
-    E = rng.uniform(0.5, 5.0, mesh.n_tets)
-    whole = M.assemble_stiffness(mesh, E, 0.3, chunk_size=mesh.n_tets)
-    monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 34)
-    chunk = max(1, mesh.n_tets // 7)
+    E = rng.uniform(0.5, 5.0, m)
+    whole = M.assemble_stiffness(mesh, E, 0.3, chunk_size=m)
+    lam, mu = M.lame_parameters(E, 0.3)
+    F = np.broadcast_to(np.eye(3) + 0.05 * rng.normal(size=(3, 3)), (m, 3, 3))
+    fields = {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(np.linalg.inv(F), 0, -1),
+              "lnJ": np.log(np.linalg.det(F))}
+    residual_form = M._neo_hookean_forms()[0]
+    whole_vector = M._assemble(mesh, residual_form, fields, chunk_size=m)
+    chunk = next(c for c in range(max(1, m // 9), m) if (-(-m // c)) % 2 == 1 and -(-m // c) >= 5)
+    monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 2 * chunk)  # two chunks per group, and a remainder
     grouped = M.assemble_stiffness(mesh, E, 0.3, chunk_size=chunk)
-    assert -(-mesh.n_tets // chunk) > 2 * 2  # more chunks than two groups hold
     assert abs(grouped - whole).max() <= 1e-12 * abs(whole).max()
     assert grouped.nnz == whole.nnz
+    grouped_vector = M._assemble(mesh, residual_form, fields, chunk_size=chunk)
+    np.testing.assert_allclose(grouped_vector, whole_vector, rtol=0, atol=1e-12 * np.abs(whole_vector).max())
+    assert np.abs(whole_vector).max() > 0
 
 
 def test_uniaxial_bar_is_exact():
