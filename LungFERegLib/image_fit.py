@@ -372,34 +372,29 @@ def fine_image(
             weighted = g_matrix.multiply(robust[:, None]).tocsr()
             rhs = (-(weighted.T @ residual) - elastic_weight * (stiffness @ (u.ravel() - u_c)) - jumps @ u.ravel()
                    + surface_weight * (spring_rhs - spring_matrix @ u.ravel()))
-            if iteration == 0 and basis is not None:  # the level's unknowns: control points
+            if iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
                 system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
                           + surface_weight * spring_matrix).tocsr()
-                projected = (basis.T @ system @ basis).tocsr()
-                # control-point combinations that move no node (sparsely filled boundary cells)
-                # are singular directions: a ridge of 1e-9 of the mean diagonal pins them at 0.
-                # That leaves the matrix too ill-conditioned for AMG-CG (hundreds of iterations),
-                # and it has 1/20 of the unknowns: always a direct factor.
-                projected = projected + sp.identity(projected.shape[0]) * (1e-9 * projected.diagonal().mean())
-                reduced = mechanics.make_solver(projected.tocsr(), np.zeros(0, dtype=int), method="direct",
-                                                points=controls)
-                level_solver = _ProjectedSolver(reduced, basis)
-                if fit_offset:
-                    coupling = weighted.T @ volume_ratio
-                    coupled = level_solver.solve(coupling)
-                    schur = float(np.sum(robust * volume_ratio**2) - coupling @ coupled)
-            elif iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
-                system = (g_matrix.T @ weighted + elastic_weight * stiffness + jumps
-                          + surface_weight * spring_matrix).tocsr()
-                if solver is None:
-                    solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
-                                                   single_precision=True)
-                else:  # same sparsity as the last level's: PARDISO keeps its symbolic analysis
-                    solver.refactor(system)
-                level_solver = solver
+                if basis is not None:  # the level's unknowns: control points
+                    projected = (basis.T @ system @ basis).tocsr()
+                    # control-point combinations that move no node (sparsely filled boundary cells)
+                    # are singular directions: a ridge of 1e-9 of the mean diagonal pins them at 0.
+                    # That leaves the matrix too ill-conditioned for AMG-CG (hundreds of
+                    # iterations), and it has 1/20 of the unknowns: always a direct factor.
+                    projected = projected + sp.identity(projected.shape[0]) * (1e-9 * projected.diagonal().mean())
+                    reduced = mechanics.make_solver(projected.tocsr(), np.zeros(0, dtype=int), method="direct",
+                                                    points=controls)
+                    level_solver = _ProjectedSolver(reduced, basis)
+                else:
+                    if solver is None:
+                        solver = mechanics.make_solver(system, fixed_dofs, method=method, points=mesh.points,
+                                                       single_precision=True)
+                    else:  # same sparsity as the last nodal level's: PARDISO keeps its symbolic analysis
+                        solver.refactor(system)
+                    level_solver = solver
                 if fit_offset:  # the offset's row and column of the Gauss-Newton matrix, frozen likewise
                     coupling = weighted.T @ volume_ratio  # d r / d offset = J per voxel
-                    coupled = solver.solve(coupling)
+                    coupled = level_solver.solve(coupling)
                     schur = float(np.sum(robust * volume_ratio**2) - coupling @ coupled)
             du = level_solver.solve(rhs)
             shift = 0.0
