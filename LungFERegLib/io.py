@@ -134,8 +134,24 @@ def prepare_output_folder(out_dir: str | os.PathLike, overwrite: bool, inputs: l
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_abandoned_folders(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
-    (tmp / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()}\n")
+    (tmp / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()} {process_identity(os.getpid()) or '-'}\n")
     return tmp
+
+
+def process_identity(pid: int) -> str | None:
+    """Who process ``pid`` is, beyond its number, on Linux: "BOOT_ID/PID_NAMESPACE/START_TICKS"
+    (the kernel's boot id, the pid namespace of this process, and the process's start time in
+    clock ticks since boot, field 22 of /proc/PID/stat). A pid number alone can be reused after
+    the process ends, and two containers can share a host name but not a process table; this
+    tells those apart. None when there is no such process or no /proc (macOS, Windows)."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        namespace = os.readlink("/proc/self/ns/pid")
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    start = stat[stat.rindex(")") + 2:].split()[19]  # after "pid (comm) ": field 3 is index 0
+    return f"{boot}/{namespace.removeprefix('pid:').strip('[]')}/{start}"
 
 
 def _process_is_gone(pid: int) -> bool:
@@ -152,24 +168,46 @@ def _process_is_gone(pid: int) -> bool:
     return False
 
 
+def _owner_is_gone(owner: str) -> bool:
+    """Whether the run named by an owner file's text ("HOST PID [IDENTITY]") has certainly ended.
+    With a Linux identity (``process_identity``): ended when the machine has rebooted since, or
+    when the pid is gone or now belongs to a later process; another pid namespace (another
+    container) cannot be checked, so its folders are kept. Without one: when the pid is gone."""
+    fields = owner.split()
+    if len(fields) not in (2, 3):
+        raise ValueError(f"not an owner record: {owner!r}")
+    host, pid = fields[0], int(fields[1])
+    if host != socket.gethostname():
+        return False
+    recorded = fields[2] if len(fields) == 3 and fields[2] != "-" else None
+    ours = process_identity(os.getpid())
+    if recorded is None or ours is None:
+        return _process_is_gone(pid)
+    (boot, namespace, _), (our_boot, our_namespace, _) = recorded.split("/"), ours.split("/")
+    if boot != our_boot:
+        return True  # every process of that boot has ended
+    if namespace != our_namespace:
+        return False  # another container's process table: cannot tell
+    return process_identity(pid) != recorded
+
+
 def remove_abandoned_folders(out_dir: Path) -> list[Path]:
     """Remove the hidden temporary siblings ``.NAME.partial-*`` of out_dir left by runs that were
     killed (SIGKILL, out of memory, power loss) before they could clean up: only those whose
-    writing process, named in their owner file, no longer runs on this host (POSIX; nothing is
-    removed on Windows). Folders of live runs, of other hosts (a shared disk) or without an owner
-    file are left alone, and so is a ``.NAME.old-*`` folder (complete earlier results, kept by a
-    kill during the final renames). Hosts that share a name but not a process table (containers)
-    should not write into one output folder at once. Returns the folders removed."""
+    writing process, named in their owner file, has ended on this host (``_owner_is_gone``;
+    POSIX, nothing is removed on Windows). Folders of live runs, of other hosts (a shared disk),
+    of other containers (Linux) or without an owner file are left alone, and so is a
+    ``.NAME.old-*`` folder (complete earlier results, kept by a kill during the final renames).
+    Returns the folders removed."""
     removed = []
-    host = socket.gethostname()
     for folder in sorted(out_dir.parent.glob(f".{glob.escape(out_dir.name)}.partial-*")):
         try:
-            owner_host, pid = (folder / OWNER_FILE).read_text().split()
-            abandoned = owner_host == host and _process_is_gone(int(pid))
+            owner = (folder / OWNER_FILE).read_text()
+            abandoned = _owner_is_gone(owner)
         except (OSError, ValueError):
             continue
         if abandoned:
-            log.info("removing %s, left by process %s that no longer runs", folder, pid)
+            log.info("removing %s, left by a run that has ended (%s)", folder, owner.strip())
             shutil.rmtree(folder, ignore_errors=True)
             removed.append(folder)
     return removed

@@ -344,6 +344,31 @@ def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_p
     assert OWNER_FILE not in json.loads((out / "summary.json").read_text())["files"]
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="process identities need Linux /proc")
+def test_owner_identities_tell_reused_pids_reboots_and_containers_apart(tmp_path):
+    """On Linux an owner file also names the writer's boot, pid namespace and start time: a
+    folder whose pid now belongs to a later process, or that was written before a reboot, is
+    removed; one written in another pid namespace (another container) is kept, since its pid
+    cannot be checked from here; a live writer's is kept."""
+    import socket
+
+    from LungFERegLib.io import OWNER_FILE, process_identity, remove_abandoned_folders
+
+    host, pid, ours = socket.gethostname(), os.getpid(), process_identity(os.getpid())
+    boot, namespace, start = ours.split("/")
+    owners = {"live": f"{host} {pid} {ours}", "reused-pid": f"{host} {pid} {boot}/{namespace}/{int(start) + 1}",
+              "before-reboot": f"{host} {pid} another-boot/{namespace}/{start}",
+              "other-container": f"{host} 4194000 {boot}/4026530000/{start}",
+              "dead-other-container-old-format": f"{host} 4194000"}
+    for name, owner in owners.items():
+        (tmp_path / f".R.partial-{name}").mkdir()
+        (tmp_path / f".R.partial-{name}" / OWNER_FILE).write_text(owner + "\n")
+    removed = remove_abandoned_folders(tmp_path / "R")
+    assert sorted(p.name for p in removed) == [".R.partial-before-reboot", ".R.partial-dead-other-container-old-format",
+                                               ".R.partial-reused-pid"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".R.partial-live", ".R.partial-other-container"]
+
+
 def test_a_failed_final_rename_puts_the_earlier_results_back(tmp_path, monkeypatch):
     """commit_output_folder moves an existing --out aside before moving the new folder in; when
     that second rename fails the earlier results go back in place, and nothing is marked for
