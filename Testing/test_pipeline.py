@@ -335,6 +335,43 @@ def test_openblas_runs_on_one_thread_inside_register_and_is_restored(cases):
     assert seen and all(threads == {1} for threads in seen), seen
 
 
+def test_register_calls_overlapping_in_threads_give_the_callers_openblas_setting_back():
+    """OpenBLAS has one process-wide thread pool. Two register calls in parallel threads that end
+    in the order they did not start in (A enters, B enters, A ends, B ends) must still leave the
+    caller's setting in place: with threadpoolctl >= 3.8 only one Python thread controls the pool
+    (older versions let B restore the one thread A had set, for good)."""
+    import threading
+
+    from threadpoolctl import ThreadpoolController, threadpool_info
+
+    def openblas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["internal_api"] == "openblas"}
+
+    if not openblas_threads():
+        pytest.skip("this numpy does not use OpenBLAS")
+    a_inside, b_inside, seen = threading.Event(), threading.Event(), []
+
+    @pipeline._openblas_on_one_thread
+    def call_a() -> None:
+        a_inside.set()
+        assert b_inside.wait(30)
+
+    @pipeline._openblas_on_one_thread
+    def call_b(worker: threading.Thread) -> None:
+        b_inside.set()
+        worker.join(30)  # A ends while B runs
+        seen.append(openblas_threads())
+
+    with ThreadpoolController().select(internal_api="openblas").limit(limits=2):
+        worker = threading.Thread(target=call_a)
+        worker.start()
+        assert a_inside.wait(30)
+        call_b(worker)
+        assert not worker.is_alive()
+        assert seen == [{1}]  # the caller's thread is limited inside its own call
+        assert openblas_threads() == {2}
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
