@@ -1,8 +1,8 @@
 """``lungfereg batch``: run many EE/EI cases from a CSV manifest, one output folder per subject.
 
 Manifest: a CSV file with a header row. Required columns ``subject``, ``ee``, ``ei``; optional
-``ct``, ``fixed``, ``ct_ei`` (an empty cell means "not given"). Relative paths are relative to the
-manifest's folder. Each row runs ``cli.run_case`` into ``OUT/<subject>/``; a failing case is recorded
+``ct``, ``fixed``, ``ct_ei``, ``stiffness_map`` (an empty cell means "not given"). Relative paths
+are relative to the manifest's folder. Each row runs ``cli.run_case`` into ``OUT/<subject>/``; a failing case is recorded
 in the summary and does not stop the others. ``OUT/batch_summary.csv`` and ``.json`` hold one row per
 subject (in manifest order).
 
@@ -29,7 +29,7 @@ from .io import InputError
 log = logging.getLogger(__name__)
 
 REQUIRED_COLUMNS = ("subject", "ee", "ei")
-OPTIONAL_COLUMNS = ("ct", "fixed", "ct_ei")
+OPTIONAL_COLUMNS = ("ct", "fixed", "ct_ei", "stiffness_map")
 
 #: Status of one case in the summary.
 STATUS_OK, STATUS_INPUT_ERROR, STATUS_ERROR = "ok", "input_error", "error"
@@ -53,6 +53,7 @@ class BatchCase:
     ct: Path | None = None
     fixed: Path | None = None
     ct_ei: Path | None = None
+    stiffness_map: Path | None = None  # label image for --regional-E
     row: int = 0  # 1-based line number in the manifest (header = line 1)
 
 
@@ -119,7 +120,7 @@ def read_manifest(path: str | Path) -> list[BatchCase]:
             return p if p.is_absolute() else base / p
 
         cases.append(BatchCase(subject, resolve("ee"), resolve("ei"), resolve("ct"), resolve("fixed"),
-                               resolve("ct_ei"), row=line))
+                               resolve("ct_ei"), resolve("stiffness_map"), row=line))
     if not cases:
         raise InputError(f"{path}: manifest has a header but no case rows; add one row per subject")
     return cases
@@ -167,6 +168,7 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
     try:
         with limits:
             result = cli.run_case(case.ee, case.ei, out, options, ct=case.ct, fixed=case.fixed, ct_ei=case.ct_ei,
+                                  stiffness_map=case.stiffness_map,
                                   overwrite=overwrite, progress=progress)
         return summary_row(case, out, result.summary, STATUS_OK, "", time.perf_counter() - t0)
     except InputError as exc:
@@ -249,16 +251,18 @@ def format_batch_table(rows: list[dict]) -> str:
 
 def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``lungfereg batch`` options (the manifest, --out, --jobs and the run options)."""
-    from .cli import _add_run_options
+    from .cli import _add_run_options, add_regional_stiffness_option
 
     parser.add_argument("manifest", type=Path,
-                        help="CSV with header subject,ee,ei[,ct][,fixed][,ct_ei]; paths relative to its folder")
+                        help="CSV with header subject,ee,ei[,ct][,fixed][,ct_ei][,stiffness_map]; paths relative "
+                             "to its folder")
     parser.add_argument("--out", type=Path, required=True,
                         help="folder for one output folder per subject and batch_summary.csv/.json")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
                         help="cases run in parallel worker processes (default 1: in this process)")
     parser.add_argument("--overwrite", action="store_true", help="replace non-empty subject output folders")
     _add_run_options(parser)
+    add_regional_stiffness_option(parser)
 
 
 def batch_command(args: argparse.Namespace) -> int:

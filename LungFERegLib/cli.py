@@ -62,14 +62,17 @@ def _options_from(args: argparse.Namespace):
     return RegistrationOptions(mesh_size_mm=args.mesh_size, youngs_modulus_kpa=args.E, poisson_ratio=args.nu,
                                fine=args.fine, solver=args.solver, load_basis=args.load_basis,
                                allow_inverted=args.allow_inverted, hilum=args.hilum,
-                               fit_hu_offset=args.fit_hu_offset).validated()
+                               fit_hu_offset=args.fit_hu_offset,
+                               regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ())).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
              diaphragm: Path | None = None, ee_label: int | None = None, ei_label: int | None = None,
              fixed_label: int | None = None, overwrite: bool = False, progress=None, figure_extras=None,
-             ct_ei: Path | None = None, export_suffixes: tuple[str, ...] = ()):
-    """Read the inputs, run the pipeline, write the output folder atomically. Returns the result."""
+             ct_ei: Path | None = None, export_suffixes: tuple[str, ...] = (), stiffness_map: Path | None = None):
+    """Read the inputs, run the pipeline, write the output folder atomically. Returns the result.
+    stiffness_map: integer label image (any grid in the EE scan's frame) whose labels
+    ``options.regional_moduli_kpa`` gives Young's moduli."""
     from . import io, outputs, pipeline
 
     if options.fine == "image" and (ct is None or ct_ei is None):
@@ -79,17 +82,19 @@ def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fix
     for suffix in export_suffixes:
         export_format(suffix)
     use_images = options.fine == "image" or (options.fine == "auto" and ct is not None and ct_ei is not None)
-    tmp = io.prepare_output_folder(out, overwrite, [ee, ei, ct, fixed, diaphragm, ct_ei])
+    tmp = io.prepare_output_folder(out, overwrite, [ee, ei, ct, fixed, diaphragm, ct_ei, stiffness_map])
     try:
         ee_mask, ee_geometry = io.read_mask(ee, ee_label)
         ei_mask, ei_geometry = io.read_mask(ei, ei_label)
         fixed_mask = fixed_geometry = diaphragm_mask = diaphragm_geometry = None
+        images = {}
         if fixed is not None:
             fixed_mask, fixed_geometry = io.read_mask(fixed, fixed_label)
         if diaphragm is not None:
             diaphragm_mask, diaphragm_geometry = io.read_mask(diaphragm)
         reference = io.geometry_of_file(ct) if ct is not None else ee_geometry
-        images = {}
+        if stiffness_map is not None:
+            images["stiffness_labels"], images["stiffness_geometry"] = io.read_label_image(stiffness_map)
         if use_images:
             images["ee_ct"], _ = io.read_image(ct)
             images["ei_ct"], images["ei_ct_geometry"] = io.read_image(ct_ei)
@@ -99,7 +104,7 @@ def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fix
                                    diaphragm_mask=diaphragm_mask, diaphragm_geometry=diaphragm_geometry, **images)
         result.summary["inputs"] = {name: str(path) if path else None for name, path in
                                     (("ee", ee), ("ei", ei), ("ct", ct), ("ct_ei", ct_ei), ("fixed", fixed),
-                                     ("diaphragm", diaphragm))}
+                                     ("diaphragm", diaphragm), ("stiffness_map", stiffness_map))}
         outputs.write_run_outputs(result, tmp, figure_extras=figure_extras(result) if figure_extras else None,
                                   export_suffixes=export_suffixes)
         io.commit_output_folder(tmp, out)
@@ -127,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     result = run_case(args.ee, args.ei, args.out, options, ct=args.ct, ct_ei=args.ct_ei, fixed=args.fixed,
                       diaphragm=args.diaphragm, ee_label=args.ee_label, ei_label=args.ei_label,
                       fixed_label=args.fixed_label, overwrite=args.overwrite, progress=ProgressBar(not args.quiet),
-                      export_suffixes=tuple(args.export_mesh))
+                      export_suffixes=tuple(args.export_mesh), stiffness_map=args.stiffness_map)
     print_summary(result.summary)
     print(f"results written to {args.out}")
     return 0
@@ -204,6 +209,22 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def label_modulus(text: str) -> tuple[int, float]:
+    """Parse one ``--regional-E`` item, LABEL=KPA (e.g. ``2=0.5``)."""
+    label, _, value = text.partition("=")
+    try:
+        return int(label), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not LABEL=KPA (e.g. 2=0.5: label 2 of the stiffness map "
+                                         "at 0.5 kPa)") from None
+
+
+def add_regional_stiffness_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--regional-E", nargs="+", type=label_modulus, default=None, metavar="LABEL=KPA",
+                   help="Young's modulus (kPa) of tets whose centroid lies in these labels of the stiffness "
+                        "map, e.g. 1=0.5 (emphysema softer); the other tets keep --E")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lungfereg", description="Lung deformation and strain from an "
                                      "end-expiration and an end-inspiration lung mask by finite-element fitting.")
@@ -237,7 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--export-mesh", nargs="+", default=[], metavar="SUFFIX",
                    help="also write mesh_ee in these meshio formats, e.g. .inp (Abaqus) .msh (gmsh) .xdmf")
+    p.add_argument("--stiffness-map", type=Path, default=None, metavar="LABELS",
+                   help="integer label image in the EE scan's frame (any grid) for --regional-E")
     _add_run_options(p)
+    add_regional_stiffness_option(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("demo", help="phantom -> run -> recovered vs true strain")

@@ -71,6 +71,16 @@ class ImageGeometry:
         a = self.direction_matrix @ np.diag(self.spacing)
         return (np.asarray(points_lps, dtype=float) - np.asarray(self.origin)) @ np.linalg.inv(a).T
 
+    def nearest_voxel_values(self, values: np.ndarray, points_lps: np.ndarray, outside: int = -1) -> np.ndarray:
+        """Value of the voxel nearest each LPS point (n, 3) mm in ``values`` (k, j, i) on this grid;
+        ``outside`` for points beyond the grid. Returns (n,) int (a label lookup)."""
+        ijk = np.rint(self.lps_to_index(points_lps)).astype(int)
+        inside = np.all((ijk >= 0) & (ijk < np.asarray(self.size)), axis=1)
+        out = np.full(len(ijk), outside, dtype=int)
+        i, j, k = ijk[inside].T
+        out[inside] = values[k, j, i]
+        return out
+
     def voxel_centres_lps(self) -> np.ndarray:
         """LPS positions of all voxel centres, shape (nk, nj, ni, 3)."""
         k, j, i = np.meshgrid(*(np.arange(n) for n in self.array_shape), indexing="ij")

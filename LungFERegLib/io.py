@@ -95,6 +95,18 @@ def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.nda
     return mask, geometry
 
 
+def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
+    """Read an integer label image (k, j, i) int64 with its geometry; InputError when the file
+    holds a vector image or non-integer values (a CT or a probability map, not labels)."""
+    array, geometry = read_image(path)
+    if array.ndim != 3:
+        raise InputError(f"{path}: a label image must be a scalar image, this one has {array.shape[-1]} components")
+    if not np.array_equal(array, np.rint(array)):
+        raise InputError(f"{path}: holds non-integer values, so it is not a label image; export the "
+                         "segmentation as a labelmap")
+    return array.astype(np.int64), geometry
+
+
 @contextmanager
 def atomic_file(path: str | os.PathLike) -> Iterator[str]:
     """Yield a temporary file name beside ``path`` (same suffix, so writers pick the format) and

@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
 
 from . import pardiso
+from .geometry import ImageGeometry
 from .io import InputError
 from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
 from .ordering import factor_with_order, order_free_dofs
@@ -83,6 +84,24 @@ def check_material(E: float | np.ndarray, nu: float | np.ndarray, n_tets: int | 
         if arr.ndim > 1 or (arr.ndim == 1 and n_tets is not None and arr.shape[0] != n_tets):
             raise InputError(f"{name} must be a scalar or one value per tetrahedron ({n_tets},); "
                              f"got shape {arr.shape}")
+
+
+def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
+                    moduli_kpa: dict[int, float], default_kpa: float) -> tuple[np.ndarray, np.ndarray]:
+    """Young's modulus per tetrahedron from a label image (regional stiffness, e.g. emphysema).
+
+    labels: integer (k, j, i) image on ``geometry`` (any grid, spacing and direction; LPS mm).
+    Each tet takes the modulus (kPa) that ``moduli_kpa`` lists for the label of the voxel nearest
+    its centroid, and ``default_kpa`` where that label is not listed or the centroid is off the
+    grid. A tet that straddles two regions takes the one at its centroid, so region boundaries
+    are resolved to about a mesh size. Returns (E (m,) kPa, the label at each tet's centroid (m,),
+    -1 off the grid). Raises InputError for a modulus that is not positive and finite."""
+    check_material(np.array([default_kpa, *moduli_kpa.values()], dtype=float), 0.0)
+    codes = geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
+    E = np.full(mesh.n_tets, float(default_kpa))
+    for label, modulus in moduli_kpa.items():  # one vectorised pass per listed label
+        E[codes == int(label)] = float(modulus)
+    return E, codes
 
 
 def lame_parameters(E: float | np.ndarray, nu: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:

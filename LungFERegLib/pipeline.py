@@ -57,6 +57,9 @@ class RegistrationOptions:
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
     hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
     fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
+    # regional stiffness: ((label, E kPa), ...) for the labels of the stiffness label map given to
+    # register(); tets elsewhere keep youngs_modulus_kpa
+    regional_moduli_kpa: tuple[tuple[int, float], ...] = ()
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -73,6 +76,13 @@ class RegistrationOptions:
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
             raise InputError(f"mesh size must be positive (got {self.mesh_size_mm} mm)")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
+        labels = [label for label, _ in self.regional_moduli_kpa]
+        if len(set(labels)) != len(labels):
+            raise InputError(f"a label is given two regional moduli ({labels}); give each label once")
+        if any(not float(label).is_integer() for label in labels):
+            raise InputError(f"regional-modulus labels must be integers (got {labels})")
+        if self.regional_moduli_kpa:
+            mechanics_check(np.array([E for _, E in self.regional_moduli_kpa], dtype=float), self.poisson_ratio)
         return self
 
 
@@ -210,6 +220,29 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     return coarse
 
 
+def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndarray | None,
+                    geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
+    """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
+    Returns (E, summary record {label: {"E_kPa", "tets", "volume_fraction"}}). InputError when
+    no listed label reaches a tet (a map on another patient frame, or the wrong labels)."""
+    E = options.youngs_modulus_kpa
+    if labels is None:
+        return E, {}
+    moduli = {int(label): float(value) for label, value in options.regional_moduli_kpa}
+    element_E, codes = mechanics.regional_moduli(mesh, labels, geometry, moduli, E)
+    if not np.isin(codes, list(moduli)).any():
+        raise InputError(f"no tet of the EE lung lies in a voxel labelled {sorted(moduli)} of the stiffness map "
+                         f"(labels found at the tets: {np.unique(codes).tolist()}, -1 = off the map); check the "
+                         "labels and that the map is in the EE scan's frame")
+    volumes = tet_signed_volumes(mesh.points, mesh.tets)
+    record = {str(label): {"E_kPa": moduli[label], "tets": int(np.sum(codes == label)),
+                           "volume_fraction": float(volumes[codes == label].sum() / volumes.sum())}
+              for label in moduli}
+    log.info("regional stiffness: %s", ", ".join(f"label {k}: {v['tets']} tets at {v['E_kPa']:g} kPa"
+                                                    for k, v in record.items()))
+    return element_E, record
+
+
 def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry,
                    mesh_size_mm: float | None):
     """The EE and EI masks on the grids the geometry stages work on: each as given, or, when its
@@ -279,6 +312,8 @@ def register(
     ee_ct: np.ndarray | None = None,
     ei_ct: np.ndarray | None = None,
     ei_ct_geometry: ImageGeometry | None = None,
+    stiffness_labels: np.ndarray | None = None,
+    stiffness_geometry: ImageGeometry | None = None,
 ) -> RegistrationResult:
     """Fit the FE model so the deformed EE lung matches the EI lung.
 
@@ -287,6 +322,8 @@ def register(
     reference_geometry: output grid (default: ee_geometry).
     ee_ct, ei_ct: HU images (k, j, i) for ``fine="image"``; ee_ct lies on reference_geometry,
     ei_ct on ei_ct_geometry (default: ei_geometry).
+    stiffness_labels: integer label image (k, j, i) on stiffness_geometry (default: ee_geometry)
+    whose labels ``options.regional_moduli_kpa`` gives moduli (``mechanics.regional_moduli``).
     progress: called as progress(fraction, message) between and inside stages; it may raise
     ``Cancelled`` to stop the run.
     Raises InputError for bad input (empty masks, unanchored lungs, nu >= 0.5, inverted elements
@@ -298,6 +335,16 @@ def register(
     fixed_geometry = fixed_geometry or ee_geometry
     diaphragm_geometry = diaphragm_geometry or ee_geometry
     ei_ct_geometry = ei_ct_geometry or ei_geometry
+    stiffness_geometry = stiffness_geometry or ee_geometry
+    if bool(options.regional_moduli_kpa) != (stiffness_labels is not None):
+        raise InputError("regional stiffness needs both a label map (--stiffness-map) and the modulus of at least "
+                         "one of its labels (--regional-E LABEL=KPA); give both or neither")
+    if stiffness_labels is not None and tuple(np.shape(stiffness_labels)) != tuple(stiffness_geometry.array_shape):
+        raise InputError(f"the stiffness label map has shape {np.shape(stiffness_labels)} but its geometry expects "
+                         f"(k, j, i) = {stiffness_geometry.array_shape}")
+    if stiffness_labels is not None and not np.array_equal(stiffness_labels, np.rint(stiffness_labels)):
+        raise InputError("the stiffness map is not a label map (it holds non-integer values); give an integer "
+                         "label image, e.g. a segmentation exported as a labelmap")
     if options.fine == "image" and (ee_ct is None or ei_ct is None):
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     if options.fine == "auto":
@@ -339,7 +386,8 @@ def register(
     surf = fitting.surface_nodes(mesh, boundary)
 
     stages.start("assembly")
-    stiffness = mechanics.assemble_stiffness(mesh, E, nu)
+    element_E, regional = _element_moduli(mesh, options, stiffness_labels, stiffness_geometry)
+    stiffness = mechanics.assemble_stiffness(mesh, element_E, nu)
     fixed_dofs = mechanics.node_dofs(boundary.fixed_nodes)
     solver = mechanics.make_solver(stiffness, fixed_dofs, points=mesh.points,
                                    method=_fit_solver_method(options.solver, mesh, options.fine))
@@ -395,7 +443,8 @@ def register(
         "units": {"length": "mm", "stress": "kPa", "strain": "1"},
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
-                    "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset},
+                    "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
+                    "regional_E_kPa": regional},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

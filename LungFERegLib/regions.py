@@ -100,16 +100,6 @@ def _distance_to_mask_mm(mask: np.ndarray, geometry: ImageGeometry, points: np.n
     return sample_field(distance, geometry, points, order=1, outside="nearest")
 
 
-def _mask_value_at(values: np.ndarray, geometry: ImageGeometry, points: np.ndarray) -> np.ndarray:
-    """Nearest-voxel value of an image (k, j, i) at LPS points; -1 outside the grid."""
-    ijk = np.rint(geometry.lps_to_index(points)).astype(int)
-    inside = np.all((ijk >= 0) & (ijk < np.asarray(geometry.size)), axis=1)
-    out = np.full(len(points), -1, dtype=int)
-    i, j, k = ijk[inside].T
-    out[inside] = values[k, j, i]
-    return out
-
-
 def automatic_labels(points: np.ndarray, facets: np.ndarray, facet_lung: np.ndarray,
                      normal_radius_mm: float) -> np.ndarray:
     """Diaphragm / mediastinal / rib-cage codes (f,) from smoothed normals and position (rules 1-3)."""
@@ -194,7 +184,7 @@ def label_boundary(
         labels[hit] = DIAPHRAGM
         notes.append(f"diaphragm mask relabelled {int(hit.sum())} facets")
     if label_image is not None:
-        codes = _mask_value_at(label_image, label_geometry, centroids)
+        codes = label_geometry.nearest_voxel_values(label_image, centroids)
         valid = np.isin(codes, list(REGION_NAMES))
         labels[valid] = codes[valid]
         notes.append(f"label image relabelled {int(valid.sum())} facets")

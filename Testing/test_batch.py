@@ -82,6 +82,22 @@ def test_manifest_paths_resolve_relative_to_its_folder(cases):
     assert [c.row for c in parsed] == [2, 3, 4]
 
 
+def test_manifest_stiffness_map_column_reaches_the_run(cases, tmp_path):
+    """A per-subject stiffness label map (column stiffness_map) with --regional-E for the batch."""
+    from LungFERegLib.io import read_image
+
+    mask, geometry = read_image(cases["root"] / "data" / "alpha" / "ee.nii.gz")
+    write_image(tmp_path / "labels.nii.gz", (mask > 0).astype(np.uint8) * 3, geometry)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"subject,ee,ei,stiffness_map\nalpha,{cases['root'] / 'data/alpha/ee.nii.gz'},"
+                        f"{cases['root'] / 'data/alpha/ei.nii.gz'},labels.nii.gz\n")
+    assert batch.read_manifest(manifest)[0].stiffness_map == tmp_path / "labels.nii.gz"
+    out = tmp_path / "out"
+    assert batch.batch_command(_parse([str(manifest), "--out", str(out), *RUN_OPTIONS, "--regional-E", "3=2"])) == 0
+    regional = json.loads((out / "alpha" / "summary.json").read_text())["options"]["regional_E_kPa"]
+    assert regional["3"]["E_kPa"] == 2.0 and regional["3"]["tets"] > 0
+
+
 def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):
     out = tmp_path / "out"
     status = batch.batch_command(_parse([str(cases["manifest"]), "--out", str(out), *RUN_OPTIONS]))

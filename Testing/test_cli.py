@@ -95,6 +95,37 @@ def test_hilum_option_reaches_the_registration_options():
     assert _options_from(args).hilum == "translate"
 
 
+def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
+    """--stiffness-map with --regional-E: the label map is read on its own grid (here the EE CT's),
+    the summary records the region and the map among the inputs, the folder meets the contract;
+    a map of non-integer values and a malformed LABEL=KPA are refused with exit status 2."""
+    from LungFERegLib.io import geometry_of_file, read_image, write_image
+
+    ct, geometry = read_image(phantom_dir / "ee_ct.nii.gz")
+    z = geometry.voxel_centres_lps()[..., 2]
+    labels = phantom_dir.parent / "stiffness_labels.nii.gz"
+    write_image(labels, np.where(z > np.median(z), 4, 0).astype(np.int16), geometry)
+    out = tmp_path / "R"
+    assert main(run_args(phantom_dir, out, "--fine", "none", "--stiffness-map", str(labels),
+                         "--regional-E", "4=5", "0=2.5")) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    regional = summary["options"]["regional_E_kPa"]
+    assert regional["4"]["E_kPa"] == 5.0 and regional["4"]["tets"] > 0
+    assert regional["4"]["tets"] + regional["0"]["tets"] == summary["mesh"]["tets"]
+    assert summary["inputs"]["stiffness_map"] == str(labels)
+    if CHECKER.exists():
+        proc = subprocess.run([sys.executable, str(CHECKER), str(out), str(phantom_dir / "ee_ct.nii.gz")],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert geometry_of_file(labels).same_grid(geometry)
+    code = main(run_args(phantom_dir, tmp_path / "bad", "--stiffness-map", str(phantom_dir / "ee_ct.nii.gz"),
+                         "--regional-E", "4=5"))
+    assert code == 2 and "not a label image" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit) as exit_info:
+        main(run_args(phantom_dir, tmp_path / "bad", "--stiffness-map", str(labels), "--regional-E", "4:5"))
+    assert exit_info.value.code == 2 and "is not LABEL=KPA" in capsys.readouterr().err
+
+
 def test_shared_checker_accepts_the_run_folder(run_dir, phantom_dir):
     if not CHECKER.exists():
         pytest.skip(f"{CHECKER} not found (the shared tools are not next to the repository)")

@@ -240,6 +240,34 @@ def test_layered_bar_regional_stiffness():
     assert np.abs(u[0::3]).max() < 1e-10 and np.abs(u[1::3]).max() < 1e-10
 
 
+@pytest.mark.parametrize("direction", ["identity", "oblique"])
+def test_layered_bar_with_moduli_from_a_label_map(direction):
+    """regional_moduli reads each tet's label at its centroid on a label map of its own grid
+    (anisotropic voxels, oblique axes, LPS): the layered bar built from it is exact again, and
+    the tets off the map keep the default modulus."""
+    from conftest import grid_around, rotation
+
+    E_low, E_high, sigma = 1.0, 4.0, 0.3
+    mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
+    p = mesh.points
+    axes = np.eye(3) if direction == "identity" else rotation([1, 2, 3], 25.0)
+    grid = grid_around((0.5, 0.5, 2.0), 3.0, (0.03, 0.05, 0.04), axes.ravel())
+    labels = np.where(grid.voxel_centres_lps()[..., 2] < 2.0, 7, 3)
+    E, codes = M.regional_moduli(mesh, labels, grid, {7: E_low, 3: E_high}, default_kpa=50.0)
+    assert set(codes.tolist()) == {3, 7}
+    top = facets_where(mesh, outward_facets(mesh), np.isclose(p[:, 2], 4.0))
+    K = M.assemble_stiffness(mesh, E, 0.0)
+    u = M.make_solver(K, roller_dofs(p)).solve(M.normal_traction_operator(p, top) @ np.full(mesh.n_nodes, sigma))
+    z = p[:, 2]
+    exact_z = np.where(z < 2.0, sigma * z / E_low, sigma * 2.0 / E_low + sigma * (z - 2.0) / E_high)
+    assert np.abs(u[2::3] - exact_z).max() < 1e-10
+    small = grid_around((0.5, 0.5, 1.0), 0.6, (0.03, 0.05, 0.04), axes.ravel())  # covers part of the bar only
+    E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: E_low}, default_kpa=50.0)
+    assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == E_low) and 0 < np.sum(codes == 7) < mesh.n_tets
+    with pytest.raises(InputError, match="Young's modulus"):
+        M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
+
+
 def test_thick_sphere_converges_to_lame_solution():
     a, b, E, nu, pressure = 1.0, 2.0, 1.0, 0.3, 0.1
     errors, sizes = [], []
