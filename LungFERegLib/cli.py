@@ -124,6 +124,11 @@ def print_summary(summary: dict) -> None:
           f"{err['characteristic_length_mm']:.1f} mm), HD95 {err['hd95_mm']:.2f} mm, mean {err['mean_mm']:.2f} mm")
     s = summary["strain"]
     print("strain mean±sd: " + ", ".join(f"{c} {s[c]['mean']:+.3f}±{s[c]['std']:.3f}" for c in ("xx", "yy", "zz", "J")))
+    regional = summary["options"].get("regional_E_kPa") or {}
+    if regional:
+        print("regional E: " + ", ".join(f"label {label} {r['E_kPa']:g} kPa ({r['tets']} tets, "
+                                          f"{100 * r['volume_fraction']:.0f} % of the volume)"
+                                          for label, r in regional.items()))
     print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
 
 

@@ -92,6 +92,8 @@ def _write_meshes(result: RegistrationResult, folder: Path, export_suffixes: tup
     mesh = result.ee_mesh
     cell_data = {name: value for name, value in result.element_strain.items()}
     cell_data["region"] = tet_region_labels(mesh, result)
+    if result.element_youngs_modulus_kpa is not None:
+        cell_data["youngs_modulus_kPa"] = result.element_youngs_modulus_kpa
     point_data = {"displacement": result.displacement}
     mesh_io.write_vtu(folder / "mesh_ee.vtu", mesh, point_data, cell_data)
     mesh_io.write_vtu(folder / "mesh_ei_predicted.vtu", TetMesh(mesh.points + result.displacement, mesh.tets),

@@ -101,6 +101,7 @@ class RegistrationResult:
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
+    element_youngs_modulus_kpa: (m,) Young's modulus of each tet (kPa; uniform unless regional).
     """
 
     ee_mesh: TetMesh
@@ -118,6 +119,7 @@ class RegistrationResult:
     surface_distance_mm: np.ndarray
     summary: dict
     timings_s: dict[str, float] = field(default_factory=dict)
+    element_youngs_modulus_kpa: np.ndarray | None = None
 
 
 class _Stages:
@@ -474,4 +476,5 @@ def register(
         grid_displacement=grid_u, grid_strain=grid_strain, grid_lung_mask=inside,
         ei_surface_points=ei_points, ei_surface_triangles=ei_triangles,
         boundary_nodes=boundary_nodes, surface_distance_mm=node_distance,
-        summary=summary, timings_s=timings)
+        summary=summary, timings_s=timings,
+        element_youngs_modulus_kpa=np.broadcast_to(np.asarray(element_E, dtype=float), (mesh.n_tets,)).copy())

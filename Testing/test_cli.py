@@ -100,6 +100,7 @@ def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
     the summary records the region and the map among the inputs, the folder meets the contract;
     a map of non-integer values and a malformed LABEL=KPA are refused with exit status 2."""
     from LungFERegLib.io import geometry_of_file, read_image, write_image
+    from LungFERegLib.mesh_io import read_vtu
 
     ct, geometry = read_image(phantom_dir / "ee_ct.nii.gz")
     z = geometry.voxel_centres_lps()[..., 2]
@@ -113,6 +114,10 @@ def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
     assert regional["4"]["E_kPa"] == 5.0 and regional["4"]["tets"] > 0
     assert regional["4"]["tets"] + regional["0"]["tets"] == summary["mesh"]["tets"]
     assert summary["inputs"]["stiffness_map"] == str(labels)
+    mesh, _, cells = read_vtu(out / "mesh_ee.vtu")  # each tet's modulus, by the label at its centroid
+    above = mesh.points[mesh.tets].mean(axis=1)[:, 2] > np.median(z) + float(np.linalg.norm(geometry.spacing))
+    below = mesh.points[mesh.tets].mean(axis=1)[:, 2] < np.median(z) - float(np.linalg.norm(geometry.spacing))
+    assert np.all(cells["youngs_modulus_kPa"][above] == 5.0) and np.all(cells["youngs_modulus_kPa"][below] == 2.5)
     if CHECKER.exists():
         proc = subprocess.run([sys.executable, str(CHECKER), str(out), str(phantom_dir / "ee_ct.nii.gz")],
                               capture_output=True, text=True, timeout=120)
