@@ -225,19 +225,28 @@ def test_uniaxial_bar_is_exact():
         assert np.allclose(strain, np.diag([-nu * sigma / E, -nu * sigma / E, sigma / E]), atol=1e-8, rtol=0)
 
 
-def test_layered_bar_regional_stiffness():
-    # nu = 0 decouples the lateral directions; in series the strain is sigma / E_layer
-    E_low, E_high, sigma = 1.0, 4.0, 0.3
-    mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
+LAYERED = dict(E_low=1.0, E_high=4.0, sigma=0.3)  # a 1 x 1 x 4 bar, the lower half soft
+
+
+def layered_bar_errors(mesh: TetMesh, E: np.ndarray) -> tuple[float, float]:
+    """Uniaxial traction sigma on the top of the layered bar with per-tet moduli E, rollers
+    below; nu = 0 decouples the lateral directions, so in series the strain is sigma / E_layer.
+    Returns the largest axial and lateral displacement errors (mm)."""
+    E_low, E_high, sigma = LAYERED["E_low"], LAYERED["E_high"], LAYERED["sigma"]
     p = mesh.points
-    E = np.where(p[mesh.tets].mean(axis=1)[:, 2] < 2.0, E_low, E_high)
     top = facets_where(mesh, outward_facets(mesh), np.isclose(p[:, 2], 4.0))
     K = M.assemble_stiffness(mesh, E, 0.0)
     u = M.make_solver(K, roller_dofs(p)).solve(M.normal_traction_operator(p, top) @ np.full(mesh.n_nodes, sigma))
     z = p[:, 2]
     exact_z = np.where(z < 2.0, sigma * z / E_low, sigma * 2.0 / E_low + sigma * (z - 2.0) / E_high)
-    assert np.abs(u[2::3] - exact_z).max() < 1e-10
-    assert np.abs(u[0::3]).max() < 1e-10 and np.abs(u[1::3]).max() < 1e-10
+    return float(np.abs(u[2::3] - exact_z).max()), float(max(np.abs(u[0::3]).max(), np.abs(u[1::3]).max()))
+
+
+def test_layered_bar_regional_stiffness():
+    mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
+    E = np.where(mesh.points[mesh.tets].mean(axis=1)[:, 2] < 2.0, LAYERED["E_low"], LAYERED["E_high"])
+    axial, lateral = layered_bar_errors(mesh, E)
+    assert axial < 1e-10 and lateral < 1e-10
 
 
 @pytest.mark.parametrize("direction", ["identity", "oblique"])
@@ -247,23 +256,16 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
     the tets off the map keep the default modulus."""
     from conftest import grid_around, rotation
 
-    E_low, E_high, sigma = 1.0, 4.0, 0.3
     mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
-    p = mesh.points
     axes = np.eye(3) if direction == "identity" else rotation([1, 2, 3], 25.0)
     grid = grid_around((0.5, 0.5, 2.0), 3.0, (0.03, 0.05, 0.04), axes.ravel())
     labels = np.where(grid.voxel_centres_lps()[..., 2] < 2.0, 7, 3)
-    E, codes = M.regional_moduli(mesh, labels, grid, {7: E_low, 3: E_high}, default_kpa=50.0)
+    E, codes = M.regional_moduli(mesh, labels, grid, {7: LAYERED["E_low"], 3: LAYERED["E_high"]}, default_kpa=50.0)
     assert set(codes.tolist()) == {3, 7}
-    top = facets_where(mesh, outward_facets(mesh), np.isclose(p[:, 2], 4.0))
-    K = M.assemble_stiffness(mesh, E, 0.0)
-    u = M.make_solver(K, roller_dofs(p)).solve(M.normal_traction_operator(p, top) @ np.full(mesh.n_nodes, sigma))
-    z = p[:, 2]
-    exact_z = np.where(z < 2.0, sigma * z / E_low, sigma * 2.0 / E_low + sigma * (z - 2.0) / E_high)
-    assert np.abs(u[2::3] - exact_z).max() < 1e-10
+    assert layered_bar_errors(mesh, E)[0] < 1e-10
     small = grid_around((0.5, 0.5, 1.0), 0.6, (0.03, 0.05, 0.04), axes.ravel())  # covers part of the bar only
-    E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: E_low}, default_kpa=50.0)
-    assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == E_low) and 0 < np.sum(codes == 7) < mesh.n_tets
+    E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: 1.0}, default_kpa=50.0)
+    assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == 1.0) and 0 < np.sum(codes == 7) < mesh.n_tets
     with pytest.raises(InputError, match="Young's modulus"):
         M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
 
