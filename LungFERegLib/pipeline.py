@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -282,17 +283,54 @@ def _grid_statistics(grid_strain: resample.GriddedCellFields) -> dict:
     return {name: {"mean": float(v.mean()), "std": float(v.std())} for name, v in values.items()}
 
 
+class _OneOpenBLASThread:
+    """OpenBLAS (numpy's and scipy's BLAS) on one thread while any ``register`` call runs, and
+    the setting from before the first call given back when the last one ends. Our dense algebra
+    is batched 3x3 work that gains nothing from threads, while idle OpenBLAS threads spin and
+    take cores from MKL PARDISO's factorisations and the writer threads (DESIGN: Jacobi-CG on
+    100 k tets 14-20 s with two OpenBLAS threads, 1.1-1.6 s with one). MKL and OpenMP keep theirs.
+
+    OpenBLAS has one process-wide pool, and threadpoolctl (>= 3.8) lets only one Python thread
+    at a time change it. Calls overlapping in threads therefore share one limit: a count under a
+    lock makes the first set it and the last restore it, each after taking control of the pool
+    (otherwise a call that ends first restores the caller's setting under the others, and the last
+    one to end restores "one thread" for good)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._users = 0
+        self._limit = None
+
+    def __enter__(self) -> None:
+        from threadpoolctl import OpenBLASController, ThreadpoolController
+
+        with self._lock:
+            if self._users == 0:
+                OpenBLASController.clear_controlling_thread(force=True)
+                self._limit = ThreadpoolController().select(internal_api="openblas").limit(limits=1)
+            self._users += 1
+
+    def __exit__(self, *exc) -> None:
+        from threadpoolctl import OpenBLASController
+
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                OpenBLASController.clear_controlling_thread(force=True)
+                self._limit.restore_original_limits()
+                OpenBLASController.clear_controlling_thread(force=True)
+                self._limit = None
+
+
+#: the one guard of this process's OpenBLAS pool (a process-wide resource needs a process-wide count)
+_ONE_OPENBLAS_THREAD = _OneOpenBLASThread()
+
+
 def _openblas_on_one_thread(function):
-    """Run ``function`` with OpenBLAS (numpy's and scipy's BLAS) limited to one thread, restored
-    after. Our dense algebra is batched 3x3 work that gains nothing from threads, while idle
-    OpenBLAS threads spin and take cores from MKL PARDISO's factorisations and the writer
-    threads (DESIGN: Jacobi-CG on 100 k tets 14-20 s with two OpenBLAS threads, 1.1-1.6 s with
-    one). MKL and OpenMP keep their threads."""
+    """Run ``function`` inside ``_ONE_OPENBLAS_THREAD``, also when it raises."""
     @functools.wraps(function)
     def limited(*args, **kwargs):
-        from threadpoolctl import ThreadpoolController
-
-        with ThreadpoolController().select(internal_api="openblas").limit(limits=1):
+        with _ONE_OPENBLAS_THREAD:
             return function(*args, **kwargs)
 
     return limited

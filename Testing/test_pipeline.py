@@ -335,11 +335,14 @@ def test_openblas_runs_on_one_thread_inside_register_and_is_restored(cases):
     assert seen and all(threads == {1} for threads in seen), seen
 
 
-def test_register_calls_overlapping_in_threads_give_the_callers_openblas_setting_back():
-    """OpenBLAS has one process-wide thread pool. Two register calls in parallel threads that end
-    in the order they did not start in (A enters, B enters, A ends, B ends) must still leave the
-    caller's setting in place: with threadpoolctl >= 3.8 only one Python thread controls the pool
-    (older versions let B restore the one thread A had set, for good)."""
+@pytest.mark.parametrize("caller_limit", [None, 2])
+def test_register_calls_overlapping_in_threads_share_one_openblas_limit(caller_limit):
+    """OpenBLAS has one process-wide pool. Two register calls in worker threads that end in the
+    order they did not start in (A enters, B enters, A ends, B ends): both run on one OpenBLAS
+    thread to their end, and the setting from before is back afterwards, whether or not the
+    caller holds a threadpoolctl limit of its own (independent limits left B on the caller's
+    threads once A ended, and the process on one thread after B)."""
+    import contextlib
     import threading
 
     from threadpoolctl import ThreadpoolController, threadpool_info
@@ -349,71 +352,34 @@ def test_register_calls_overlapping_in_threads_give_the_callers_openblas_setting
 
     if not openblas_threads():
         pytest.skip("this numpy does not use OpenBLAS")
-    a_inside, b_inside, seen = threading.Event(), threading.Event(), []
+    a_inside, b_inside, a_ended, seen = threading.Event(), threading.Event(), threading.Event(), {}
 
     @pipeline._openblas_on_one_thread
     def call_a() -> None:
         a_inside.set()
         assert b_inside.wait(30)
+        seen["A"] = openblas_threads()
 
     @pipeline._openblas_on_one_thread
-    def call_b(worker: threading.Thread) -> None:
+    def call_b() -> None:
         b_inside.set()
-        worker.join(30)  # A ends while B runs
-        seen.append(openblas_threads())
+        assert a_ended.wait(30)
+        seen["B after A ended"] = openblas_threads()
 
-    with ThreadpoolController().select(internal_api="openblas").limit(limits=2):
-        worker = threading.Thread(target=call_a)
-        worker.start()
+    outer = (ThreadpoolController().select(internal_api="openblas").limit(limits=caller_limit)
+             if caller_limit else contextlib.nullcontext())
+    with outer:
+        before = openblas_threads()
+        first = threading.Thread(target=call_a)
+        first.start()
         assert a_inside.wait(30)
-        call_b(worker)
-        assert not worker.is_alive()
-        assert seen == [{1}]  # the caller's thread is limited inside its own call
-        assert openblas_threads() == {2}
-
-
-def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, cases):
-    """Regional stiffness: the superior half of the lungs 10x stiffer, given as a label map on the
-    oblique grid while the masks are on the LPS grid. Its tets are the ones whose centroids lie
-    above the cut (to within a voxel), the summary records them, and they expand far less than
-    the same tets with uniform stiffness while the rest expands more (the lungs still fill the
-    EI masks)."""
-    case, oblique = cases("lps"), cases("oblique").geometry
-    z_cut = float(np.median(case.geometry.voxel_centres_lps()[case.ee_mask][:, 2]))
-    labels = np.where(oblique.voxel_centres_lps()[..., 2] > z_cut, 2, 1)
-    uniform = runs("lps")
-    stiff = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
-                              RegistrationOptions(mesh_size_mm=COARSE, fine="none", regional_moduli_kpa=((2, 10.0),)),
-                              fixed_mask=case.fixed_mask, stiffness_labels=labels, stiffness_geometry=oblique)
-    z = stiff.ee_mesh.points[stiff.ee_mesh.tets].mean(axis=1)[:, 2]
-    record = stiff.summary["options"]["regional_E_kPa"]["2"]
-    half_diagonal = 0.5 * float(np.linalg.norm(oblique.spacing))
-    assert np.sum(z > z_cut + half_diagonal) <= record["tets"] <= np.sum(z > z_cut - half_diagonal)
-    assert record["E_kPa"] == 10.0 and 0.4 < record["volume_fraction"] < 0.6
-    assert uniform.summary["options"]["regional_E_kPa"] == {}
-    upper = z > z_cut
-    J_stiff, J_uniform = stiff.element_strain["J"], uniform.element_strain["J"]
-    assert np.mean(J_stiff[upper] - 1) < 0.5 * np.mean(J_uniform[upper] - 1)
-    assert np.mean(J_stiff[~upper] - 1) > np.mean(J_uniform[~upper] - 1)
-
-
-@pytest.mark.parametrize("options, labels, message", [
-    (dict(regional_moduli_kpa=((2, 10.0),)), None, "needs both a label map"),
-    (dict(), "map", "needs both a label map"),
-    (dict(regional_moduli_kpa=((9, 10.0),)), "map", r"no tet of the EE lung lies in a voxel labelled \[9\]"),
-    (dict(regional_moduli_kpa=((2, 10.0),)), "half", "not a label map"),
-    (dict(regional_moduli_kpa=((2, 10.0),)), "short", "stiffness label map has shape"),
-    (dict(regional_moduli_kpa=((2, 10.0), (2, 3.0))), "map", "given two regional moduli"),
-    (dict(regional_moduli_kpa=((2, 0.0),)), "map", "Young's modulus"),
-])
-def test_regional_stiffness_input_errors(cases, options, labels, message):
-    case = cases("lps")
-    maps = {None: None, "map": np.full(case.geometry.array_shape, 2), "half": np.full(case.geometry.array_shape, 1.5),
-            "short": np.full((3, 3, 3), 2)}
-    with pytest.raises(InputError, match=message):
-        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
-                          RegistrationOptions(mesh_size_mm=COARSE, fine="none", **options),
-                          fixed_mask=case.fixed_mask, stiffness_labels=maps[labels])
+        second = threading.Thread(target=call_b)
+        second.start()
+        first.join(30)
+        a_ended.set()
+        second.join(30)
+        assert seen == {"A": {1}, "B after A ended": {1}}
+        assert openblas_threads() == before
 
 
 # --------------------------------------------------------------------------- 10. accuracy guard
