@@ -199,11 +199,16 @@ def _check_reference_covers_lung(reference: ImageGeometry, ee_mask: np.ndarray, 
                          "a reference image that covers the EE mask (same patient frame)")
 
 
-def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, size,
+def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, stiffness_E, size,
                length, ee_mask, ee_geometry, reference_geometry, ee_ct, ei_ct, ei_ct_geometry, progress):
     """Run ``options.fine`` (resolved, not "auto") on top of the coarse fit; returns its FitResult.
-    solver: the coarse fit's factor of K, whose method (direct or AMG) the image step also uses."""
-    E, method = options.youngs_modulus_kpa, options.fine
+    solver: the coarse fit's factor of K, whose method (direct or AMG) the image step also uses.
+    The springs and the image step weigh their data terms against K by a modulus: the
+    volume-weighted mean of the tets' moduli (--E unless the stiffness is regional), so that
+    only the stiffness itself, not how it is split between --E and --regional-E, matters."""
+    method = options.fine
+    E = (float(stiffness_E) if np.ndim(stiffness_E) == 0
+         else float(np.average(stiffness_E, weights=tet_signed_volumes(mesh.points, mesh.tets))))
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
                                            spacing_mm=max(2.5 * size, 0.12 * length),
@@ -439,7 +444,7 @@ def register(
     coarse_load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
 
     stages.start("fine_fit")
-    fine = _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness,
+    fine = _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, element_E,
                       size, length, ee_clean, ee_geometry, reference_geometry, ee_ct, ei_ct,
                       ei_ct_geometry, stages.sub)
     u = fine.displacement

@@ -382,6 +382,67 @@ def test_register_calls_overlapping_in_threads_share_one_openblas_limit(caller_l
         assert openblas_threads() == before
 
 
+def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, cases):
+    """Regional stiffness: the superior half of the lungs 10x stiffer, given as a label map on the
+    oblique grid while the masks are on the LPS grid. Its tets are the ones whose centroids lie
+    above the cut (to within a voxel), the summary records them, and they expand far less than
+    the same tets with uniform stiffness while the rest expands more (the lungs still fill the
+    EI masks)."""
+    case, oblique = cases("lps"), cases("oblique").geometry
+    z_cut = float(np.median(case.geometry.voxel_centres_lps()[case.ee_mask][:, 2]))
+    labels = np.where(oblique.voxel_centres_lps()[..., 2] > z_cut, 2, 1)
+    uniform = runs("lps")
+    stiff = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                              RegistrationOptions(mesh_size_mm=COARSE, fine="none", regional_moduli_kpa=((2, 10.0),)),
+                              fixed_mask=case.fixed_mask, stiffness_labels=labels, stiffness_geometry=oblique)
+    z = stiff.ee_mesh.points[stiff.ee_mesh.tets].mean(axis=1)[:, 2]
+    record = stiff.summary["options"]["regional_E_kPa"]["2"]
+    half_diagonal = 0.5 * float(np.linalg.norm(oblique.spacing))
+    assert np.sum(z > z_cut + half_diagonal) <= record["tets"] <= np.sum(z > z_cut - half_diagonal)
+    assert record["E_kPa"] == 10.0 and 0.4 < record["volume_fraction"] < 0.6
+    assert uniform.summary["options"]["regional_E_kPa"] == {}
+    upper = z > z_cut
+    J_stiff, J_uniform = stiff.element_strain["J"], uniform.element_strain["J"]
+    assert np.mean(J_stiff[upper] - 1) < 0.5 * np.mean(J_uniform[upper] - 1)
+    assert np.mean(J_stiff[~upper] - 1) > np.mean(J_uniform[~upper] - 1)
+
+
+@pytest.mark.parametrize("fine", ["springs", "image"])
+def test_only_the_stiffness_matters_not_how_it_is_given(cases, fine):
+    """E = 5 kPa everywhere given as --E 5, or as --E 1 with a label map that gives every tet
+    5 kPa: the same K, so the same fit, also for the steps that weigh their data terms against K
+    (springs, image)."""
+    case = cases("lps")
+    images = dict(ee_ct=case.ee_ct, ei_ct=case.ei_ct) if fine == "image" else {}
+    results = [pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                                 RegistrationOptions(mesh_size_mm=COARSE, fine=fine, **options),
+                                 fixed_mask=case.fixed_mask, **images, **maps)
+               for options, maps in [(dict(youngs_modulus_kpa=5.0), {}),
+                                     (dict(youngs_modulus_kpa=1.0, regional_moduli_kpa=((1, 5.0),)),
+                                      dict(stiffness_labels=np.ones(case.geometry.array_shape, np.int16)))]]
+    assert results[1].summary["options"]["regional_E_kPa"]["1"]["volume_fraction"] == pytest.approx(1.0)
+    np.testing.assert_allclose(results[1].displacement, results[0].displacement, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("options, labels, message", [
+    (dict(regional_moduli_kpa=((2, 10.0),)), None, "needs both a label map"),
+    (dict(), "map", "needs both a label map"),
+    (dict(regional_moduli_kpa=((9, 10.0),)), "map", r"no tet of the EE lung lies in a voxel labelled \[9\]"),
+    (dict(regional_moduli_kpa=((2, 10.0),)), "half", "not a label map"),
+    (dict(regional_moduli_kpa=((2, 10.0),)), "short", "stiffness label map has shape"),
+    (dict(regional_moduli_kpa=((2, 10.0), (2, 3.0))), "map", "given two regional moduli"),
+    (dict(regional_moduli_kpa=((2, 0.0),)), "map", "Young's modulus"),
+])
+def test_regional_stiffness_input_errors(cases, options, labels, message):
+    case = cases("lps")
+    maps = {None: None, "map": np.full(case.geometry.array_shape, 2), "half": np.full(case.geometry.array_shape, 1.5),
+            "short": np.full((3, 3, 3), 2)}
+    with pytest.raises(InputError, match=message):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=COARSE, fine="none", **options),
+                          fixed_mask=case.fixed_mask, stiffness_labels=maps[labels])
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
