@@ -96,15 +96,20 @@ def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.nda
 
 
 def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
-    """Read an integer label image (k, j, i) int64 with its geometry; InputError when the file
-    holds a vector image or non-integer values (a CT or a probability map, not labels)."""
+    """Read a label image (k, j, i) with its geometry, in its own dtype; InputError when the file
+    holds a vector image, non-integer values (a CT or a probability map, not labels) or labels
+    beyond the int64 range."""
     array, geometry = read_image(path)
     if array.ndim != 3:
         raise InputError(f"{path}: a label image must be a scalar image, this one has {array.shape[-1]} components")
-    if not np.array_equal(array, np.rint(array)):
+    if array.dtype.kind == "f" and not np.all(np.mod(array, 1) == 0):
         raise InputError(f"{path}: holds non-integer values, so it is not a label image; export the "
                          "segmentation as a labelmap")
-    return array.astype(np.int64), geometry
+    if array.dtype.kind not in "iubf":
+        raise InputError(f"{path}: pixel type {array.dtype} is not a label type; export an integer labelmap")
+    if array.dtype == np.uint64 and array.max() > np.iinfo(np.int64).max:
+        raise InputError(f"{path}: labels above {np.iinfo(np.int64).max} are not supported; renumber the labels")
+    return array, geometry
 
 
 @contextmanager
@@ -155,8 +160,11 @@ def process_identity(pid: int) -> str | None:
     (the kernel's boot id, the pid namespace of this process, and the process's start time in
     clock ticks since boot, field 22 of /proc/PID/stat). A pid number alone can be reused after
     the process ends, and two containers can share a host name but not a process table; this
-    tells those apart. None when there is no such process or no /proc (macOS, Windows)."""
+    tells those apart. None when there is no such process, when it cannot be read (hidepid), when
+    /proc belongs to another pid namespace, or when there is no /proc (macOS, Windows)."""
     try:
+        if os.readlink("/proc/self") != str(os.getpid()):
+            return None  # a /proc mounted for another pid namespace
         boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
         namespace = os.readlink("/proc/self/ns/pid")
         stat = Path(f"/proc/{pid}/stat").read_text()
@@ -164,6 +172,18 @@ def process_identity(pid: int) -> str | None:
         return None
     start = stat[stat.rindex(")") + 2:].split()[19]  # after "pid (comm) ": field 3 is index 0
     return f"{boot}/{namespace.removeprefix('pid:').strip('[]')}/{start}"
+
+
+def boot_time() -> float | None:
+    """When this Linux machine booted (seconds since the epoch, ``btime`` of /proc/stat); None
+    without /proc."""
+    try:
+        for line in Path("/proc/stat").read_text().splitlines():
+            if line.startswith("btime "):
+                return float(line.split()[1])
+    except OSError:
+        pass
+    return None
 
 
 def _process_is_gone(pid: int) -> bool:
@@ -180,11 +200,15 @@ def _process_is_gone(pid: int) -> bool:
     return False
 
 
-def _owner_is_gone(owner: str) -> bool:
-    """Whether the run named by an owner file's text ("HOST PID [IDENTITY]") has certainly ended.
-    With a Linux identity (``process_identity``): ended when the machine has rebooted since, or
-    when the pid is gone or now belongs to a later process; another pid namespace (another
-    container) cannot be checked, so its folders are kept. Without one: when the pid is gone."""
+def _owner_is_gone(owner: str, written: float) -> bool:
+    """Whether the run named by an owner file's text ("HOST PID [IDENTITY]"), written at time
+    ``written`` (its mtime, seconds since the epoch), has certainly ended.
+
+    With a Linux identity (``process_identity``): on this boot, when its pid is gone or now
+    belongs to a later process; from another boot, only when the file is older than this boot
+    (a newer one comes from another machine with this host name on a shared disk); from another
+    pid namespace (another container) never, since its pid cannot be checked from here.
+    Without one: when the pid is gone."""
     fields = owner.split()
     if len(fields) not in (2, 3):
         raise ValueError(f"not an owner record: {owner!r}")
@@ -197,10 +221,12 @@ def _owner_is_gone(owner: str) -> bool:
         return _process_is_gone(pid)
     (boot, namespace, _), (our_boot, our_namespace, _) = recorded.split("/"), ours.split("/")
     if boot != our_boot:
-        return True  # every process of that boot has ended
+        booted = boot_time()
+        return booted is not None and written < booted
     if namespace != our_namespace:
-        return False  # another container's process table: cannot tell
-    return process_identity(pid) != recorded
+        return False
+    current = process_identity(pid)
+    return _process_is_gone(pid) if current is None else current != recorded
 
 
 def remove_abandoned_folders(out_dir: Path) -> list[Path]:
@@ -210,12 +236,13 @@ def remove_abandoned_folders(out_dir: Path) -> list[Path]:
     POSIX, nothing is removed on Windows). Folders of live runs, of other hosts (a shared disk),
     of other containers (Linux) or without an owner file are left alone, and so is a
     ``.NAME.old-*`` folder (complete earlier results, kept by a kill during the final renames).
-    Returns the folders removed."""
+    Without /proc (macOS), hosts that share a name but not a process table should not write into
+    one output folder at once. Returns the folders removed."""
     removed = []
     for folder in sorted(out_dir.parent.glob(f".{glob.escape(out_dir.name)}.partial-*")):
         try:
             owner = (folder / OWNER_FILE).read_text()
-            abandoned = _owner_is_gone(owner)
+            abandoned = _owner_is_gone(owner, (folder / OWNER_FILE).stat().st_mtime)
         except (OSError, ValueError):
             continue
         if abandoned:

@@ -383,26 +383,41 @@ def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_p
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="process identities need Linux /proc")
 def test_owner_identities_tell_reused_pids_reboots_and_containers_apart(tmp_path):
     """On Linux an owner file also names the writer's boot, pid namespace and start time: a
-    folder whose pid now belongs to a later process, or that was written before a reboot, is
-    removed; one written in another pid namespace (another container) is kept, since its pid
-    cannot be checked from here; a live writer's is kept."""
+    folder whose pid now belongs to a later process, or written before this machine booted, is
+    removed; one written in another pid namespace (another container), or from another boot but
+    after this one began (another machine with this host name on a shared disk), is kept, and so
+    is a live writer's. The start time is the real one: boot time + ticks is when the process
+    was spawned."""
     import socket
+    import time
 
-    from LungFERegLib.io import OWNER_FILE, process_identity, remove_abandoned_folders
+    from LungFERegLib.io import OWNER_FILE, boot_time, process_identity, remove_abandoned_folders
 
+    spawned = time.time()
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        start_ticks = int(process_identity(child.pid).split("/")[2])
+        assert abs(boot_time() + start_ticks / os.sysconf("SC_CLK_TCK") - spawned) < 2.0
+    finally:
+        child.kill()
+        child.wait()
     host, pid, ours = socket.gethostname(), os.getpid(), process_identity(os.getpid())
     boot, namespace, start = ours.split("/")
     owners = {"live": f"{host} {pid} {ours}", "reused-pid": f"{host} {pid} {boot}/{namespace}/{int(start) + 1}",
               "before-reboot": f"{host} {pid} another-boot/{namespace}/{start}",
+              "other-machine": f"{host} {pid} another-boot/{namespace}/{start}",
               "other-container": f"{host} 4194000 {boot}/4026530000/{start}",
-              "dead-other-container-old-format": f"{host} 4194000"}
+              "dead-old-format": f"{host} 4194000"}
     for name, owner in owners.items():
         (tmp_path / f".R.partial-{name}").mkdir()
         (tmp_path / f".R.partial-{name}" / OWNER_FILE).write_text(owner + "\n")
+    before_boot = boot_time() - 60.0
+    os.utime(tmp_path / ".R.partial-before-reboot" / OWNER_FILE, (before_boot, before_boot))
     removed = remove_abandoned_folders(tmp_path / "R")
-    assert sorted(p.name for p in removed) == [".R.partial-before-reboot", ".R.partial-dead-other-container-old-format",
+    assert sorted(p.name for p in removed) == [".R.partial-before-reboot", ".R.partial-dead-old-format",
                                                ".R.partial-reused-pid"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".R.partial-live", ".R.partial-other-container"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".R.partial-live", ".R.partial-other-container",
+                                                           ".R.partial-other-machine"]
 
 
 def test_a_failed_final_rename_puts_the_earlier_results_back(tmp_path, monkeypatch):
