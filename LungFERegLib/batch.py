@@ -265,6 +265,19 @@ def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     add_regional_stiffness_option(parser)
 
 
+def _check_regional_stiffness(cases: list[BatchCase], moduli_given: bool, manifest: Path) -> None:
+    """Before any case runs: --regional-E needs a stiffness_map cell in every row, and a stiffness
+    map needs --regional-E (a batch mixing uniform and regional stiffness is refused, not guessed)."""
+    with_map = [c.subject for c in cases if c.stiffness_map is not None]
+    if moduli_given and len(with_map) < len(cases):
+        missing = [c.subject for c in cases if c.stiffness_map is None]
+        raise InputError(f"{manifest}: --regional-E needs a label map in column 'stiffness_map' for every row; "
+                         f"none for {', '.join(missing)}")
+    if with_map and not moduli_given:
+        raise InputError(f"{manifest}: column 'stiffness_map' gives label maps ({', '.join(with_map)}) but no "
+                         "moduli: add --regional-E LABEL=KPA, or empty the column")
+
+
 def batch_command(args: argparse.Namespace) -> int:
     """Run ``lungfereg batch`` from parsed arguments; prints the summary table.
 
@@ -280,6 +293,7 @@ def batch_command(args: argparse.Namespace) -> int:
     cases = read_manifest(args.manifest)
     if args.jobs < 1:
         raise InputError(f"--jobs must be at least 1 (got {args.jobs})")
+    _check_regional_stiffness(cases, bool(options.regional_moduli_kpa), args.manifest)
     quiet = args.quiet
 
     def report(row: dict, n_done: int, n_total: int) -> None:

@@ -97,6 +97,8 @@ def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
     are resolved to about a mesh size. Returns (E (m,) kPa, the label at each tet's centroid (m,),
     -1 off the grid). Raises InputError for a modulus that is not positive and finite."""
     check_material(np.array([default_kpa, *moduli_kpa.values()], dtype=float), 0.0)
+    if any(int(label) < 0 for label in moduli_kpa):
+        raise InputError(f"labels must be non-negative (got {sorted(moduli_kpa)}); -1 marks tets off the map")
     codes = geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
     E = np.full(mesh.n_tets, float(default_kpa))
     for label, modulus in moduli_kpa.items():  # one vectorised pass per listed label

@@ -80,8 +80,9 @@ class RegistrationOptions:
         labels = [label for label, _ in self.regional_moduli_kpa]
         if len(set(labels)) != len(labels):
             raise InputError(f"a label is given two regional moduli ({labels}); give each label once")
-        if any(not float(label).is_integer() for label in labels):
-            raise InputError(f"regional-modulus labels must be integers (got {labels})")
+        if any(not float(label).is_integer() or label < 0 for label in labels):
+            raise InputError(f"regional-modulus labels must be non-negative integers, the values of a label map "
+                             f"(got {labels})")
         if self.regional_moduli_kpa:
             mechanics_check(np.array([E for _, E in self.regional_moduli_kpa], dtype=float), self.poisson_ratio)
         return self
@@ -228,6 +229,12 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     return coarse
 
 
+def _holds_integers(values: np.ndarray) -> bool:
+    """Whether an image holds only integer values (any integer dtype does; floats must be whole)."""
+    values = np.asarray(values)
+    return values.dtype.kind in "iub" or bool(np.all(np.mod(values, 1) == 0))
+
+
 def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndarray | None,
                     geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
     """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
@@ -248,6 +255,10 @@ def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndar
               for label in moduli}
     log.info("regional stiffness: %s", ", ".join(f"label {k}: {v['tets']} tets at {v['E_kPa']:g} kPa"
                                                     for k, v in record.items()))
+    unused = [label for label, r in record.items() if r["tets"] == 0]
+    if unused:
+        log.warning("regional stiffness: no tet lies in label(s) %s of the stiffness map; their moduli are unused",
+                    ", ".join(unused))
     return element_E, record
 
 
@@ -387,7 +398,7 @@ def register(
     if stiffness_labels is not None and tuple(np.shape(stiffness_labels)) != tuple(stiffness_geometry.array_shape):
         raise InputError(f"the stiffness label map has shape {np.shape(stiffness_labels)} but its geometry expects "
                          f"(k, j, i) = {stiffness_geometry.array_shape}")
-    if stiffness_labels is not None and not np.array_equal(stiffness_labels, np.rint(stiffness_labels)):
+    if stiffness_labels is not None and not _holds_integers(stiffness_labels):
         raise InputError("the stiffness map is not a label map (it holds non-integer values); give an integer "
                          "label image, e.g. a segmentation exported as a labelmap")
     if options.fine == "image" and (ee_ct is None or ei_ct is None):

@@ -96,6 +96,13 @@ def test_manifest_stiffness_map_column_reaches_the_run(cases, tmp_path):
     assert batch.batch_command(_parse([str(manifest), "--out", str(out), *RUN_OPTIONS, "--regional-E", "3=2"])) == 0
     regional = json.loads((out / "alpha" / "summary.json").read_text())["options"]["regional_E_kPa"]
     assert regional["3"]["E_kPa"] == 2.0 and regional["3"]["tets"] > 0
+    uniform = tmp_path / "uniform.csv"  # a row without a map: refused before any case runs
+    uniform.write_text(manifest.read_text().replace(",labels.nii.gz", ","))
+    with pytest.raises(InputError, match="column 'stiffness_map' for every row; none for alpha"):
+        batch.batch_command(_parse([str(uniform), "--out", str(tmp_path / "o2"), *RUN_OPTIONS, "--regional-E", "3=2"]))
+    with pytest.raises(InputError, match="add --regional-E"):
+        batch.batch_command(_parse([str(manifest), "--out", str(tmp_path / "o3"), *RUN_OPTIONS]))
+    assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
 
 
 def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):

@@ -268,6 +268,8 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
     assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == 1.0) and 0 < np.sum(codes == 7) < mesh.n_tets
     with pytest.raises(InputError, match="Young's modulus"):
         M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
+    with pytest.raises(InputError, match="non-negative"):
+        M.regional_moduli(mesh, labels, grid, {-1: 2.0}, default_kpa=1.0)
 
 
 def test_thick_sphere_converges_to_lame_solution():

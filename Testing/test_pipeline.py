@@ -432,6 +432,7 @@ def test_only_the_stiffness_matters_not_how_it_is_given(cases, fine):
     (dict(regional_moduli_kpa=((2, 10.0),)), "short", "stiffness label map has shape"),
     (dict(regional_moduli_kpa=((2, 10.0), (2, 3.0))), "map", "given two regional moduli"),
     (dict(regional_moduli_kpa=((2, 0.0),)), "map", "Young's modulus"),
+    (dict(regional_moduli_kpa=((-1, 5.0),)), "map", "non-negative integers"),
 ])
 def test_regional_stiffness_input_errors(cases, options, labels, message):
     case = cases("lps")
