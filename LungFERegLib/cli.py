@@ -63,7 +63,8 @@ def _options_from(args: argparse.Namespace):
                                fine=args.fine, solver=args.solver, load_basis=args.load_basis,
                                allow_inverted=args.allow_inverted, hilum=args.hilum,
                                fit_hu_offset=args.fit_hu_offset,
-                               regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ())).validated()
+                               regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
+                               field_spacing_mm=args.field_spacing).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -197,6 +198,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="fine step after the coarse load fit: image (needs --ct and --ct-ei), pressure-field, "
                         "springs, displacement (the paper's) or none; default auto = image when both CTs are "
                         "given, else pressure-field")
+    p.add_argument("--field-spacing", type=float, default=None, metavar="MM",
+                   help="pressure-field step: spacing of its traction basis in mm (default: 2.5 mesh sizes or "
+                        "12 %% of the lung height, the larger); finer fits the surface closer, slower")
     p.add_argument("--solver", choices=("auto", "direct", "amg"), default="auto",
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",

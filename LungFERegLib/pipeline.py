@@ -61,6 +61,9 @@ class RegistrationOptions:
     # regional stiffness: ((label, E kPa), ...) for the labels of the stiffness label map given to
     # register(); tets elsewhere keep youngs_modulus_kpa
     regional_moduli_kpa: tuple[tuple[int, float], ...] = ()
+    # pressure-field step: spacing of its Gaussian traction basis; None: max(2.5 h, 0.12 lung height).
+    # Finer fits the surface closer (more load patterns, slower) but lets the loads vary faster.
+    field_spacing_mm: float | None = None
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -76,6 +79,8 @@ class RegistrationOptions:
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
             raise InputError(f"mesh size must be positive (got {self.mesh_size_mm} mm)")
+        if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
+            raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
         labels = [label for label, _ in self.regional_moduli_kpa]
         if len(set(labels)) != len(labels):
@@ -212,7 +217,7 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
          else float(np.average(stiffness_E, weights=tet_signed_volumes(mesh.points, mesh.tets))))
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
-                                           spacing_mm=max(2.5 * size, 0.12 * length),
+                                           spacing_mm=options.field_spacing_mm or max(2.5 * size, 0.12 * length),
                                            shifts=options.hilum == "translate", progress=progress)
     if method == "springs":
         return fitting.fine_springs(stiffness, mesh, boundary, surf, target, coarse, coarse_load,

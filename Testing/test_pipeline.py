@@ -444,6 +444,24 @@ def test_regional_stiffness_input_errors(cases, options, labels, message):
                           fixed_mask=case.fixed_mask, stiffness_labels=maps[labels])
 
 
+def test_a_finer_pressure_field_fits_the_surface_closer(runs, cases):
+    """--field-spacing sets the spacing of the pressure field's traction basis: more patterns at
+    a finer spacing, a closer surface fit; the default (2.5 mesh sizes here) is recorded too, and
+    a spacing that is not a positive length is refused."""
+    case = cases("lps")
+    default = runs("lps", fine="pressure-field").summary["loads"]
+    fine = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                             RegistrationOptions(mesh_size_mm=COARSE, fine="pressure-field", field_spacing_mm=3.0),
+                             fixed_mask=case.fixed_mask).summary["loads"]
+    assert default["fine_info"]["basis_spacing_mm"] == pytest.approx(2.5 * COARSE)
+    assert fine["fine_info"]["basis_spacing_mm"] == 3.0
+    assert fine["fine_info"]["n_basis"] > 1.5 * default["fine_info"]["n_basis"]
+    assert fine["fine_rms_residual_mm"] < 0.9 * default["fine_rms_residual_mm"]
+    for bad in (0.0, -2.0, float("nan")):
+        with pytest.raises(InputError, match="pressure-field spacing must be a positive length"):
+            RegistrationOptions(field_spacing_mm=bad).validated()
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
