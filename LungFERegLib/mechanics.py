@@ -32,6 +32,7 @@ from .geometry import ImageGeometry
 from .io import InputError
 from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
 from .ordering import factor_with_order, order_free_dofs
+from .strain import linear_strain, tensor_components
 
 logger = logging.getLogger(__name__)
 
@@ -113,6 +114,32 @@ def lame_parameters(E: float | np.ndarray, nu: float | np.ndarray) -> tuple[np.n
     nu = np.asarray(nu, dtype=float)
     return E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), E / (2.0 * (1.0 + nu))
 
+
+
+#: Names of the stress outputs (per tet, kPa): Cauchy stress components in world axes (LPS), the
+#: mean stress tr(sigma)/3 (tension positive) and the von Mises stress.
+STRESS_NAMES = ("stress_xx", "stress_yy", "stress_zz", "stress_xy", "stress_xz", "stress_yz",
+                "stress_mean", "von_mises")
+
+
+def linear_stress(grad_u: np.ndarray, E: float | np.ndarray, nu: float | np.ndarray) -> dict[str, np.ndarray]:
+    """Stress of the linear-elastic model, sigma = lambda tr(eps) I + 2 mu eps, per element.
+
+    grad_u: displacement gradients (m, 3, 3), du_a/dX_b in world axes (LPS); E (kPa) and nu scalar
+    or per element (m,). Returns ``STRESS_NAMES`` -> (m,) kPa: the tensor components
+    (tension positive), the mean stress tr(sigma)/3 (minus the pressure) and the von Mises stress
+    sqrt(3/2 s:s), s the deviator. Stress scales with E: give the tissue's modulus for kPa that
+    mean something (with the default E = 1 kPa they are in units of E)."""
+    lam, mu = lame_parameters(E, nu)
+    eps = linear_strain(grad_u)
+    trace = np.trace(eps, axis1=-2, axis2=-1)
+    sigma = (lam * trace)[..., None, None] * np.eye(3) + (2.0 * mu)[..., None, None] * eps
+    mean = np.trace(sigma, axis1=-2, axis2=-1) / 3.0
+    deviator = sigma - mean[..., None, None] * np.eye(3)
+    out = {f"stress_{name}": value for name, value in tensor_components(sigma).items()}
+    out["stress_mean"] = mean
+    out["von_mises"] = np.sqrt(1.5 * np.sum(deviator * deviator, axis=(-2, -1)))
+    return out
 
 # --------------------------------------------------------------------------------------------
 # Stiffness (scikit-fem)

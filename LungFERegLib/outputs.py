@@ -49,6 +49,8 @@ def _volumes(result: RegistrationResult) -> list[tuple[str, Callable[[], np.ndar
     volumes += [(f"principal_strain_{name[1]}.nii.gz", cells(name), False) for name in ("e1", "e2", "e3")]
     volumes += [(f"green_lagrange_{c}.nii.gz", cells(f"E_{c}"), False) for c in TENSOR_COMPONENTS
                 if f"E_{c}" in result.grid_strain]
+    volumes += [("stress_mean.nii.gz", cells("stress_mean"), False),
+                ("stress_von_mises.nii.gz", cells("von_mises"), False)]
     volumes += [("lung_mask.nii.gz", lambda: result.grid_lung_mask.astype(np.uint8), False)]
     return volumes
 

@@ -99,12 +99,13 @@ class RegistrationResult:
 
     ee_mesh: the reference (EE) mesh. displacement: (n, 3) node displacement u, x_EI = X + u.
     facets: (f, 3) boundary triangles of ee_mesh; facet_regions: (f,) region codes (regions.py).
-    element_strain: name -> (m,) per-tet values (xx..yz, J, e1..e3, E_xx..E_yz).
+    element_strain: name -> (m,) per-tet values (xx..yz, J, e1..e3, E_xx..E_yz, and the stress
+    ``mechanics.STRESS_NAMES`` in kPa).
     reference_geometry: output grid. grid_displacement: (k, j, i, 3) float32 on it, outside the
     mesh the value of the nearest inside voxel (edge values beyond FILL_MARGIN_MM around the
     lung's box); grid_strain: mapping name -> (k, j, i) float32, 0 outside the lung, each volume
     built when looked up (``resample.GriddedCellFields``: look a volume up once and keep it);
-    grid_lung_mask: (k, j, i) bool.
+    grid_lung_mask: (k, j, i) bool. grid_strain also holds ``GRID_STRESS`` (kPa).
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
@@ -183,6 +184,8 @@ WORKING_SPACING_FRACTION = 0.25
 #: The displacement outside the mesh is the nearest inside value up to this far beyond the lung's
 #: bounding box, and constant along the grid axes further out (resample.fill_outside_nearest).
 FILL_MARGIN_MM = 10.0
+#: stress fields that are also resampled onto the output grid (all eight stay on the meshes)
+GRID_STRESS = ("stress_mean", "von_mises")
 
 
 def _fit_solver_method(requested: str, mesh: TetMesh, fine: str) -> str:
@@ -289,12 +292,14 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
     return tuple(out)
 
 
-def _element_statistics(element_strain: dict[str, np.ndarray], volumes: np.ndarray) -> dict:
-    """Volume-weighted mean and SD over the tets of each strain component and J."""
+def _element_statistics(fields: dict[str, np.ndarray], volumes: np.ndarray,
+                        names: tuple[str, ...] = (*TENSOR_COMPONENTS, "J")) -> dict:
+    """Volume-weighted mean and SD over the tets of each named per-tet field (default: the strain
+    components and J)."""
     out = {}
-    for name in (*TENSOR_COMPONENTS, "J"):
-        mean = float(np.average(element_strain[name], weights=volumes))
-        out[name] = {"mean": mean, "std": float(np.sqrt(np.average((element_strain[name] - mean) ** 2, weights=volumes)))}
+    for name in names:
+        mean = float(np.average(fields[name], weights=volumes))
+        out[name] = {"mean": mean, "std": float(np.sqrt(np.average((fields[name] - mean) ** 2, weights=volumes)))}
     return out
 
 
@@ -474,6 +479,7 @@ def register(
             f"{n_inverted} elements are inverted (J <= 0) after the '{options.fine}' fit: the surface "
             "correspondence folded the mesh; use --fine pressure-field, a larger --mesh-size, or "
             "--allow-inverted to keep the result anyway")
+    element_stress = mechanics.linear_stress(gradient, element_E, nu)
 
     stages.start("surface_error")
     boundary_nodes = np.unique(facets)
@@ -487,7 +493,8 @@ def register(
     # float32 on the grid (what the files hold): a clinical CT grid has ~10^8 voxels; the strain
     # volumes stay compact (resample.GriddedCellFields) and are built one at a time when used
     inside, point_grid, grid_strain = resample.mesh_to_grid(
-        mesh, reference_geometry, {"displacement": u}, element_strain, cell_dtype=np.float32,
+        mesh, reference_geometry, {"displacement": u},
+        {**element_strain, **{name: element_stress[name] for name in GRID_STRESS}}, cell_dtype=np.float32,
         point_dtype=np.float32)
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
@@ -527,11 +534,12 @@ def register(
         "surface_error": errors,
         "strain": _grid_statistics(grid_strain),
         "strain_elements": _element_statistics(element_strain, volumes),
+        "stress_elements": _element_statistics(element_stress, volumes, mechanics.STRESS_NAMES),
         "timings_s": timings,
     }
     return RegistrationResult(
         ee_mesh=mesh, displacement=u, facets=facets, facet_regions=boundary.labels,
-        element_strain=element_strain, reference_geometry=reference_geometry,
+        element_strain={**element_strain, **element_stress}, reference_geometry=reference_geometry,
         grid_displacement=grid_u, grid_strain=grid_strain, grid_lung_mask=inside,
         ei_surface_points=ei_points, ei_surface_triangles=ei_triangles,
         boundary_nodes=boundary_nodes, surface_distance_mm=node_distance,

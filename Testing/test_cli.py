@@ -120,6 +120,11 @@ def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
     above = mesh.points[mesh.tets].mean(axis=1)[:, 2] > np.median(z) + float(np.linalg.norm(geometry.spacing))
     below = mesh.points[mesh.tets].mean(axis=1)[:, 2] < np.median(z) - float(np.linalg.norm(geometry.spacing))
     assert np.all(cells["youngs_modulus_kPa"][above] == 5.0) and np.all(cells["youngs_modulus_kPa"][below] == 2.5)
+    assert {"stress_mean", "von_mises", "stress_xz"} <= set(cells)
+    mean_stress, _ = read_image(out / "stress_mean.nii.gz")
+    von_mises, _ = read_image(out / "stress_von_mises.nii.gz")
+    lung, _ = read_image(out / "lung_mask.nii.gz")
+    assert np.all(von_mises[lung > 0] >= 0) and np.all(mean_stress[lung == 0] == 0) and np.any(mean_stress[lung > 0] != 0)
     if CHECKER.exists():
         proc = subprocess.run([sys.executable, str(CHECKER), str(out), str(phantom_dir / "ee_ct.nii.gz")],
                               capture_output=True, text=True, timeout=120)

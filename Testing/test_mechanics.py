@@ -228,10 +228,10 @@ def test_uniaxial_bar_is_exact():
 LAYERED = dict(E_low=1.0, E_high=4.0, sigma=0.3)  # a 1 x 1 x 4 bar, the lower half soft
 
 
-def layered_bar_errors(mesh: TetMesh, E: np.ndarray) -> tuple[float, float]:
+def layered_bar(mesh: TetMesh, E: np.ndarray) -> tuple[float, float, np.ndarray]:
     """Uniaxial traction sigma on the top of the layered bar with per-tet moduli E, rollers
     below; nu = 0 decouples the lateral directions, so in series the strain is sigma / E_layer.
-    Returns the largest axial and lateral displacement errors (mm)."""
+    Returns the largest axial and lateral displacement errors (mm) and u (3n,)."""
     E_low, E_high, sigma = LAYERED["E_low"], LAYERED["E_high"], LAYERED["sigma"]
     p = mesh.points
     top = facets_where(mesh, outward_facets(mesh), np.isclose(p[:, 2], 4.0))
@@ -239,14 +239,21 @@ def layered_bar_errors(mesh: TetMesh, E: np.ndarray) -> tuple[float, float]:
     u = M.make_solver(K, roller_dofs(p)).solve(M.normal_traction_operator(p, top) @ np.full(mesh.n_nodes, sigma))
     z = p[:, 2]
     exact_z = np.where(z < 2.0, sigma * z / E_low, sigma * 2.0 / E_low + sigma * (z - 2.0) / E_high)
-    return float(np.abs(u[2::3] - exact_z).max()), float(max(np.abs(u[0::3]).max(), np.abs(u[1::3]).max()))
+    return float(np.abs(u[2::3] - exact_z).max()), float(max(np.abs(u[0::3]).max(), np.abs(u[1::3]).max())), u
 
 
 def test_layered_bar_regional_stiffness():
     mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
     E = np.where(mesh.points[mesh.tets].mean(axis=1)[:, 2] < 2.0, LAYERED["E_low"], LAYERED["E_high"])
-    axial, lateral = layered_bar_errors(mesh, E)
+    axial, lateral, u = layered_bar(mesh, E)
     assert axial < 1e-10 and lateral < 1e-10
+    # in series the stress is the applied traction in both layers, whatever their moduli
+    stress = M.linear_stress(M.displacement_gradient(mesh, u), E, 0.0)
+    sigma = LAYERED["sigma"]
+    assert np.allclose(stress["stress_zz"], sigma, atol=1e-9) and np.allclose(stress["von_mises"], sigma, atol=1e-9)
+    assert np.allclose(stress["stress_mean"], sigma / 3.0, atol=1e-9)
+    for name in ("stress_xx", "stress_yy", "stress_xy", "stress_xz", "stress_yz"):
+        assert np.abs(stress[name]).max() < 1e-9, name
 
 
 @pytest.mark.parametrize("direction", ["identity", "oblique"])
@@ -262,7 +269,7 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
     labels = np.where(grid.voxel_centres_lps()[..., 2] < 2.0, 7, 3)
     E, codes = M.regional_moduli(mesh, labels, grid, {7: LAYERED["E_low"], 3: LAYERED["E_high"]}, default_kpa=50.0)
     assert set(codes.tolist()) == {3, 7}
-    assert layered_bar_errors(mesh, E)[0] < 1e-10
+    assert layered_bar(mesh, E)[0] < 1e-10
     small = grid_around((0.5, 0.5, 1.0), 0.6, (0.03, 0.05, 0.04), axes.ravel())  # covers part of the bar only
     E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: 1.0}, default_kpa=50.0)
     assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == 1.0) and 0 < np.sum(codes == 7) < mesh.n_tets
@@ -270,6 +277,28 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
         M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
     with pytest.raises(InputError, match="non-negative"):
         M.regional_moduli(mesh, labels, grid, {-1: 2.0}, default_kpa=1.0)
+
+
+def test_stress_of_known_strains_and_its_invariants_under_rotation():
+    """linear_stress against closed forms: simple shear u = g y e_x gives sigma_xy = mu g, zero
+    mean stress and von Mises sqrt(3) mu g; a uniform dilation e gives mean stress K tr(eps) =
+    3 K e and no von Mises stress. Rotating the frame (sigma -> R sigma R^T, grad u likewise)
+    leaves the mean and von Mises stresses unchanged."""
+    E, nu, g, e = 2.0, 0.3, 0.04, 0.01
+    lam, mu = M.lame_parameters(E, nu)
+    bulk = lam + 2.0 * mu / 3.0
+    grads = np.zeros((3, 3, 3))
+    grads[0, 0, 1] = g  # simple shear
+    grads[1] = e * np.eye(3)  # dilation
+    grads[2] = np.random.default_rng(1).normal(scale=0.02, size=(3, 3))
+    out = M.linear_stress(grads, E, nu)
+    assert np.isclose(out["stress_xy"][0], mu * g) and np.isclose(out["von_mises"][0], np.sqrt(3) * mu * g)
+    assert np.isclose(out["stress_mean"][0], 0.0) and np.isclose(out["stress_xx"][0], 0.0)
+    assert np.isclose(out["stress_mean"][1], 3 * bulk * e) and np.isclose(out["von_mises"][1], 0.0, atol=1e-12)
+    rotation = np.linalg.qr(np.random.default_rng(2).normal(size=(3, 3)))[0]
+    rotated = M.linear_stress(rotation @ grads @ rotation.T, E, nu)
+    for name in ("stress_mean", "von_mises"):
+        np.testing.assert_allclose(rotated[name], out[name], atol=1e-12)
 
 
 def test_thick_sphere_converges_to_lame_solution():

@@ -402,6 +402,11 @@ def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, ca
     assert record["E_kPa"] == 10.0 and 0.4 < record["volume_fraction"] < 0.6
     assert uniform.summary["options"]["regional_E_kPa"] == {}
     upper = z > z_cut
+    # stress follows each tet's own modulus: mean stress = bulk modulus x volume strain
+    fields, E = stiff.element_strain, stiff.element_youngs_modulus_kpa
+    volume_strain = fields["xx"] + fields["yy"] + fields["zz"]
+    np.testing.assert_allclose(fields["stress_mean"], E / (3 * (1 - 2 * 0.3)) * volume_strain, rtol=1e-9, atol=1e-12)
+    assert set(np.unique(E)) == {1.0, 10.0}
     J_stiff, J_uniform = stiff.element_strain["J"], uniform.element_strain["J"]
     assert np.mean(J_stiff[upper] - 1) < 0.5 * np.mean(J_uniform[upper] - 1)
     assert np.mean(J_stiff[~upper] - 1) > np.mean(J_uniform[~upper] - 1)
