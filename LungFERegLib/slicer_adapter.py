@@ -262,7 +262,8 @@ def display_window_level(values: np.ndarray, mask: np.ndarray | None = None, cen
 
 
 def strain_display_centre(name: str) -> float:
-    """Neutral value of a strain output: 1 for the Jacobian J, 0 for every strain component."""
+    """Neutral value of a strain or stress output: 1 for the Jacobian J, 0 for every strain
+    component and for the stresses (``stress_mean``, ``von_mises``, kPa)."""
     return 1.0 if name == "J" else 0.0
 
 

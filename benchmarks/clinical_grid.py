@@ -163,7 +163,7 @@ def write_report(args, rows: list[dict], commands: list[str], fov_rows: list[dic
                      f"{' × '.join(f'{s:.2f}' for s in r['working_spacing_mm'])} | {r['tets']} | {r['wall_s']:.1f} | "
                      f"{r['peak_gb']:.2f} | {r['hausdorff_percent']:.2f} | {r['J_mean']:.3f} | "
                      + " | ".join(f"{t.get(s, 0):.1f}" for s in STAGES) + f" | {t['total']:.1f} |")
-    lines += ["", "`wall s` includes Python start-up and writing the output folder (17 strain volumes, the "
+    lines += ["", "`wall s` includes Python start-up and writing the output folder (17 strain and 2 stress volumes, the "
               "displacement field and meshes on the input grid), which `total` (the library call) does not."]
     if fov_rows:
         lines += ["", "The phantom's CT pair in a clinical field of view (padded with 40 HU), `--fine image`:", "",
