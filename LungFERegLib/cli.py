@@ -64,7 +64,7 @@ def _options_from(args: argparse.Namespace):
                                allow_inverted=args.allow_inverted, hilum=args.hilum,
                                fit_hu_offset=args.fit_hu_offset,
                                regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
-                               field_spacing_mm=args.field_spacing).validated()
+                               field_spacing_mm=args.field_spacing, material=args.material).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -186,7 +186,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    from .pipeline import FINE_METHODS, HILUM_MODES
+    from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS
 
     p.add_argument("--mesh-size", type=float, default=None, metavar="MM",
                    help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets)")
@@ -198,6 +198,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="fine step after the coarse load fit: image (needs --ct and --ct-ei), pressure-field, "
                         "springs, displacement (the paper's) or none; default auto = image when both CTs are "
                         "given, else pressure-field")
+    p.add_argument("--material", choices=MATERIALS, default="linear",
+                   help="linear (default): the fit's linear-elastic solution and stress; neo-hookean: keep the "
+                        "fitted surface, re-solve the interior with a compressible neo-Hookean model (large "
+                        "strain) and report its Cauchy stress (slower: Newton iterations)")
     p.add_argument("--field-spacing", type=float, default=None, metavar="MM",
                    help="pressure-field step: spacing of its traction basis in mm (default: 2.5 mesh sizes or "
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")

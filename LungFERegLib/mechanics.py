@@ -133,7 +133,28 @@ def linear_stress(grad_u: np.ndarray, E: float | np.ndarray, nu: float | np.ndar
     lam, mu = lame_parameters(E, nu)
     eps = linear_strain(grad_u)
     trace = np.trace(eps, axis1=-2, axis2=-1)
-    sigma = (lam * trace)[..., None, None] * np.eye(3) + (2.0 * mu)[..., None, None] * eps
+    return _stress_outputs((lam * trace)[..., None, None] * np.eye(3) + (2.0 * mu)[..., None, None] * eps)
+
+
+def neo_hookean_stress(grad_u: np.ndarray, E: float | np.ndarray, nu: float | np.ndarray) -> dict[str, np.ndarray]:
+    """Cauchy stress of the compressible neo-Hookean model of ``solve_neo_hookean``,
+    sigma = (mu (B - I) + lambda ln J I) / J with B = F F^T, per element: the same outputs as
+    ``linear_stress`` (kPa, world axes LPS, on the deformed configuration). Unlike the linear
+    stress it is zero for any rigid rotation and stays meaningful at large strain (J of 1.5 and
+    more between expiration and inspiration); it equals the linear stress to first order."""
+    lam, mu = lame_parameters(E, nu)
+    F = grad_u + np.eye(3)
+    J = np.linalg.det(F)
+    if np.any(J <= 0):
+        raise InputError(f"{int(np.sum(J <= 0))} elements are inverted (J <= 0): no neo-Hookean stress there")
+    B = F @ np.swapaxes(F, -1, -2)
+    sigma = ((mu[..., None, None] if np.ndim(mu) else mu) * (B - np.eye(3))
+             + (lam * np.log(J))[..., None, None] * np.eye(3)) / J[..., None, None]
+    return _stress_outputs(sigma)
+
+
+def _stress_outputs(sigma: np.ndarray) -> dict[str, np.ndarray]:
+    """``STRESS_NAMES`` of Cauchy stress tensors (..., 3, 3): components, tr/3, von Mises."""
     mean = np.trace(sigma, axis1=-2, axis2=-1) / 3.0
     deviator = sigma - mean[..., None, None] * np.eye(3)
     out = {f"stress_{name}": value for name, value in tensor_components(sigma).items()}
@@ -690,7 +711,7 @@ def _neo_hookean_forms():
 def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarray, fixed_dofs: np.ndarray,
                       load: np.ndarray, prescribed: np.ndarray | None = None, n_steps: int = 4,
                       tol: float = 1e-8, max_newton: int = 25, method: str = "auto",
-                      progress: Progress = None) -> np.ndarray:
+                      progress: Progress = None, initial: np.ndarray | None = None) -> np.ndarray:
     """Large-deformation static solve with a compressible neo-Hookean material.
 
     psi = mu/2 (tr C - 3) - mu ln J + lam/2 (ln J)^2 with the Lamé parameters of (E kPa, nu), which
@@ -698,7 +719,10 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     dead loads on the reference (EE) configuration (e.g. ``B @ q`` of a reference pressure);
     prescribed: (3n,) Dirichlet values in mm (only fixed dofs are read; default 0). Both are ramped
     in ``n_steps`` equal increments; inside each step Newton iterations (Dirichlet increments by
-    condensation) run until ||du|| <= tol * ||u||. Returns u (3n,) mm, interleaved.
+    condensation) run until ||du|| <= tol * ||u||. initial: (3n,) starting state (default 0, the
+    undeformed mesh); the fixed dofs then ramp from its values to ``prescribed`` (so initial =
+    prescribed on them and ``n_steps=1`` relaxes only the free dofs, e.g. from a linear solution).
+    Returns u (3n,) mm, interleaved.
     Raises RuntimeError if an element inverts (J <= 0) or Newton does not converge: use more steps.
     """
     m = mesh.n_tets
@@ -710,7 +734,8 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     n_dofs = 3 * mesh.n_nodes
     load = np.asarray(load, dtype=float).reshape(n_dofs)
     target = np.zeros(n_dofs) if prescribed is None else np.asarray(prescribed, dtype=float).reshape(n_dofs)
-    u = np.zeros(n_dofs)
+    u = np.zeros(n_dofs) if initial is None else np.array(initial, dtype=float).reshape(n_dofs)
+    start = u.copy()
 
     def kinematics(u: np.ndarray) -> dict[str, np.ndarray]:
         F = displacement_gradient(mesh, u, gradients) + np.eye(3)
@@ -728,7 +753,7 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
             internal = _assemble(mesh, residual_form, fields)
             tangent = _assemble(mesh, tangent_form, fields)
             solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3))
-            du = solver.solve(c * load - internal, prescribed=c * target - u)
+            du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
             fields = kinematics(u)
             norm_du, norm_u = np.linalg.norm(du), np.linalg.norm(u)

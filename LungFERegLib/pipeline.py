@@ -37,6 +37,10 @@ FINE_METHODS = ("auto", "none", "displacement", "springs", "pressure-field", "im
 #: with it, may also translate rigidly, fitted with the loads (fitting.translation_modes); for scans
 #: whose airways are not at the same place, e.g. per-phase pre-aligned data sets.
 HILUM_MODES = ("fixed", "translate")
+#: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
+#: fitted boundary displacement kept, the interior re-solved with the compressible neo-Hookean
+#: model (Newton from the linear solution) and its Cauchy stress, for large strains.
+MATERIALS = ("linear", "neo-hookean")
 
 
 class Cancelled(RuntimeError):
@@ -64,6 +68,7 @@ class RegistrationOptions:
     # pressure-field step: spacing of its Gaussian traction basis; None: max(2.5 h, 0.12 lung height).
     # Finer fits the surface closer (more load patterns, slower) but lets the loads vary faster.
     field_spacing_mm: float | None = None
+    material: str = "linear"  # one of MATERIALS: the interior and the stress reported
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -75,6 +80,8 @@ class RegistrationOptions:
             raise InputError(f"unknown solver {self.solver!r}; choose auto, direct or amg")
         if self.hilum not in HILUM_MODES:
             raise InputError(f"unknown hilum mode {self.hilum!r}; choose {' or '.join(HILUM_MODES)}")
+        if self.material not in MATERIALS:
+            raise InputError(f"unknown material {self.material!r}; choose {' or '.join(MATERIALS)}")
         if self.load_basis not in ("regional", "paper"):
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
@@ -235,6 +242,26 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
                           ei_ct, ei_ct_geometry, ee_mask, E, size, method=solver.method, progress=progress,
                           ee_lung_geometry=ee_geometry, fit_offset=options.fit_hu_offset)
     return coarse
+
+
+def _neo_hookean_interior(mesh: TetMesh, u: np.ndarray, facets: np.ndarray, E, nu: float,
+                          options: RegistrationOptions, progress) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """Keep the fitted boundary displacement u (n, 3) mm and re-solve the interior with the
+    compressible neo-Hookean model, by Newton from the linear solution (no body forces).
+    Returns (u, its displacement gradients, strain measures, record for the summary)."""
+    boundary = np.unique(facets)
+    try:
+        relaxed = mechanics.solve_neo_hookean(mesh, E, nu, mechanics.node_dofs(boundary), np.zeros(u.size),
+                                              prescribed=u.ravel(), n_steps=1, initial=u.ravel(),
+                                              method=options.solver, progress=progress).reshape(-1, 3)
+    except RuntimeError as exc:
+        raise InputError(f"the neo-Hookean interior did not converge ({exc}); use --material linear") from exc
+    change = np.linalg.norm(relaxed - u, axis=1)
+    gradient = mechanics.displacement_gradient(mesh, relaxed)
+    strain = strain_measures(gradient, green_lagrange=options.green_lagrange)
+    log.info("neo-Hookean interior: displacement changed by at most %.3f mm (mean %.3f mm)", change.max(), change.mean())
+    return relaxed, gradient, strain, {"max_interior_change_mm": float(change.max()),
+                                       "mean_interior_change_mm": float(change.mean())}
 
 
 def _holds_integers(values: np.ndarray) -> bool:
@@ -479,7 +506,13 @@ def register(
             f"{n_inverted} elements are inverted (J <= 0) after the '{options.fine}' fit: the surface "
             "correspondence folded the mesh; use --fine pressure-field, a larger --mesh-size, or "
             "--allow-inverted to keep the result anyway")
-    element_stress = mechanics.linear_stress(gradient, element_E, nu)
+    material_info = {}
+    if options.material == "neo-hookean":
+        u, gradient, element_strain, material_info = _neo_hookean_interior(
+            mesh, u, facets, element_E, nu, options, stages.sub)
+        element_stress = mechanics.neo_hookean_stress(gradient, element_E, nu)
+    else:
+        element_stress = mechanics.linear_stress(gradient, element_E, nu)
 
     stages.start("surface_error")
     boundary_nodes = np.unique(facets)
@@ -512,7 +545,7 @@ def register(
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
                     "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
-                    "regional_E_kPa": regional},
+                    "regional_E_kPa": regional, "material": options.material, "material_info": material_info},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

@@ -88,12 +88,13 @@ def test_every_run_option_has_help_with_units():
     assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate")
 
 
-def test_hilum_and_field_spacing_options_reach_the_registration_options():
+def test_hilum_field_spacing_and_material_options_reach_the_registration_options():
     from LungFERegLib.cli import _options_from, build_parser
 
     args = build_parser().parse_args(["run", "--ee", "a.nii", "--ei", "b.nii", "--out", "o", "--hilum", "translate",
-                                      "--field-spacing", "12.5"])
+                                      "--field-spacing", "12.5", "--material", "neo-hookean"])
     assert _options_from(args).hilum == "translate" and _options_from(args).field_spacing_mm == 12.5
+    assert _options_from(args).material == "neo-hookean"
     assert _options_from(build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o"])).field_spacing_mm is None
 
 

@@ -301,6 +301,52 @@ def test_stress_of_known_strains_and_its_invariants_under_rotation():
         np.testing.assert_allclose(rotated[name], out[name], atol=1e-12)
 
 
+def test_neo_hookean_stress_is_objective_and_reduces_to_the_linear_stress():
+    """A rigid rotation carries no neo-Hookean stress (the linear stress of its gradient is not
+    zero); a homogeneous stretch F = diag(a, b, c) matches (mu (B - I) + lambda ln J I) / J; a
+    small strain gives the linear stress to second order."""
+    E, nu = 2.0, 0.3
+    lam, mu = M.lame_parameters(E, nu)
+    R = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    grads = np.stack([R - np.eye(3), np.diag([0.3, -0.1, 0.5])])
+    nh, lin = M.neo_hookean_stress(grads, E, nu), M.linear_stress(grads, E, nu)
+    assert max(abs(nh[name][0]) for name in M.STRESS_NAMES) < 1e-12
+    assert max(abs(lin[name][0]) for name in M.STRESS_NAMES) > 0.1
+    stretch = np.array([1.3, 0.9, 1.5])
+    J = stretch.prod()
+    expected = (mu * (stretch**2 - 1) + lam * np.log(J)) / J
+    assert np.allclose([nh["stress_xx"][1], nh["stress_yy"][1], nh["stress_zz"][1]], expected)
+    gaps = []
+    for scale in (1e-3, 1e-2):
+        small = scale * np.random.default_rng(4).normal(size=(1, 3, 3))
+        nh_small, lin_small = M.neo_hookean_stress(small, E, nu), M.linear_stress(small, E, nu)
+        gaps.append(max(abs(nh_small[n][0] - lin_small[n][0]) for n in M.STRESS_NAMES[:6]) / lin_small["von_mises"][0])
+    assert gaps[0] < 0.05 and 5 < gaps[1] / gaps[0] < 20  # the relative difference grows with the strain
+    with pytest.raises(InputError, match="inverted"):
+        M.neo_hookean_stress(np.diag([-1.5, 0.0, 0.0])[None], E, nu)
+
+
+def test_neo_hookean_from_an_initial_state_relaxes_only_the_free_dofs():
+    """initial = prescribed on the fixed dofs and one step: Newton starts from the given state
+    (here the linear solution of a pressurised shell) and keeps the boundary where it is."""
+    mesh = shell_octant_mesh(2, 1.0, 2.0)
+    p = mesh.points
+    boundary = np.unique(outward_facets(mesh))
+    inner = np.isclose(np.linalg.norm(p, axis=1), 1.0)
+    prescribed = np.zeros((mesh.n_nodes, 3))
+    prescribed[inner] = 0.2 * p[inner]  # inner radius 1 -> 1.2, the rest of the boundary still
+    dofs = M.node_dofs(boundary)
+    K = M.assemble_stiffness(mesh, 1.0, 0.3)
+    linear = M.make_solver(K, dofs).solve(np.zeros(3 * mesh.n_nodes), prescribed=prescribed.ravel())
+    relaxed = M.solve_neo_hookean(mesh, 1.0, 0.3, dofs, np.zeros(3 * mesh.n_nodes), prescribed=linear,
+                                  n_steps=1, initial=linear)
+    from_zero = M.solve_neo_hookean(mesh, 1.0, 0.3, dofs, np.zeros(3 * mesh.n_nodes), prescribed=linear, n_steps=3)
+    assert np.array_equal(relaxed[dofs], linear[dofs])
+    np.testing.assert_allclose(relaxed, from_zero, atol=1e-7)  # the same equilibrium, found from either start
+    assert np.abs(relaxed - linear).max() > 1e-4  # and not the linear one
+
+
 def test_thick_sphere_converges_to_lame_solution():
     a, b, E, nu, pressure = 1.0, 2.0, 1.0, 0.3, 0.1
     errors, sizes = [], []
@@ -625,6 +671,10 @@ def test_neo_hookean_uniaxial_dead_load_matches_analytic_stretch():
     # and the linear model, for comparison, is off by the nonlinearity (not exact)
     u_lin = M.make_solver(M.assemble_stiffness(mesh, E, nu), roller_dofs(p)).solve(load).reshape(-1, 3)
     assert np.abs(u_lin[:, 2] - (l1 - 1) * p[:, 2]).max() > 1e-3
+    # the Cauchy stress of the solution is the true stress of the dead load: sigma = P F^T / J
+    stress = M.neo_hookean_stress(M.displacement_gradient(mesh, u), E, nu)
+    assert np.allclose(stress["stress_zz"], traction / l2**2, atol=1e-8)
+    assert np.abs(stress["stress_xx"]).max() < 1e-8 and np.abs(stress["stress_xz"]).max() < 1e-8
 
 
 def test_neo_hookean_small_load_agrees_with_linear():

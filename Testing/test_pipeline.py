@@ -467,6 +467,29 @@ def test_a_finer_pressure_field_fits_the_surface_closer(runs, cases):
             RegistrationOptions(field_spacing_mm=bad).validated()
 
 
+def test_neo_hookean_material_keeps_the_fitted_surface_and_relaxes_the_interior(runs, cases):
+    """--material neo-hookean: the boundary displacement of the linear fit is kept exactly, the
+    interior moves a little (recorded), and the stress is the neo-Hookean Cauchy stress of the
+    relaxed state, not the linear one; an unknown material is refused."""
+    case = cases("lps")
+    linear = runs("lps", fine="pressure-field")
+    nh = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                           RegistrationOptions(mesh_size_mm=COARSE, fine="pressure-field", material="neo-hookean"),
+                           fixed_mask=case.fixed_mask)
+    boundary = linear.boundary_nodes
+    assert np.array_equal(nh.displacement[boundary], linear.displacement[boundary])
+    change = np.linalg.norm(nh.displacement - linear.displacement, axis=1)
+    info = nh.summary["options"]["material_info"]
+    assert 0 < change.max() < 0.25 * COARSE and info["max_interior_change_mm"] == pytest.approx(change.max())
+    assert nh.summary["options"]["material"] == "neo-hookean" and linear.summary["options"]["material_info"] == {}
+    expected = mechanics.neo_hookean_stress(mechanics.displacement_gradient(nh.ee_mesh, nh.displacement), 1.0, 0.3)
+    np.testing.assert_allclose(nh.element_strain["von_mises"], expected["von_mises"], rtol=1e-12)
+    assert abs(nh.summary["stress_elements"]["stress_mean"]["mean"]
+               - linear.summary["stress_elements"]["stress_mean"]["mean"]) > 0.05
+    with pytest.raises(InputError, match="unknown material"):
+        RegistrationOptions(material="mooney").validated()
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
