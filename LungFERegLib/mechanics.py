@@ -721,7 +721,8 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     in ``n_steps`` equal increments; inside each step Newton iterations (Dirichlet increments by
     condensation) run until ||du|| <= tol * ||u||. initial: (3n,) starting state (default 0, the
     undeformed mesh); the fixed dofs then ramp from its values to ``prescribed`` (so initial =
-    prescribed on them and ``n_steps=1`` relaxes only the free dofs, e.g. from a linear solution).
+    prescribed on them and ``n_steps=1`` relaxes only the free dofs, e.g. from a linear solution);
+    the load still ramps from zero, so give an initial state that carries no load.
     Returns u (3n,) mm, interleaved.
     Raises RuntimeError if an element inverts (J <= 0) or Newton does not converge: use more steps.
     """

@@ -38,8 +38,10 @@ FINE_METHODS = ("auto", "none", "displacement", "springs", "pressure-field", "im
 #: whose airways are not at the same place, e.g. per-phase pre-aligned data sets.
 HILUM_MODES = ("fixed", "translate")
 #: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
-#: fitted boundary displacement kept, the interior re-solved with the compressible neo-Hookean
-#: model (Newton from the linear solution) and its Cauchy stress, for large strains.
+#: compressible neo-Hookean Cauchy stress, for large strains; after a surface-driven fine step the
+#: interior is first re-solved with that model from the fitted boundary displacement (Newton from
+#: the linear solution), after the image step the fitted displacement is kept as it is (its
+#: interior comes from the CTs, which a re-solve would discard).
 MATERIALS = ("linear", "neo-hookean")
 
 
@@ -215,6 +217,18 @@ def _check_reference_covers_lung(reference: ImageGeometry, ee_mask: np.ndarray, 
                          "a reference image that covers the EE mask (same patient frame)")
 
 
+def _field_spacing(options: RegistrationOptions, size: float, length: float) -> float:
+    """The pressure field's basis spacing (mm): --field-spacing, or the larger of 2.5 mesh sizes
+    and 12 % of the lung height. InputError below one mesh size: there are no finer centres than
+    one per node, and the dense pattern matrix (nodes x centres) would take the memory."""
+    if options.field_spacing_mm is None:
+        return max(2.5 * size, 0.12 * length)
+    if options.field_spacing_mm < size:
+        raise InputError(f"--field-spacing {options.field_spacing_mm:g} mm is finer than the mesh ({size:.2f} mm): "
+                         "give at least the mesh size (the default is 2.5 mesh sizes or 12 % of the lung height)")
+    return float(options.field_spacing_mm)
+
+
 def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solver, stiffness, stiffness_E, size,
                length, ee_mask, ee_geometry, reference_geometry, ee_ct, ei_ct, ei_ct_geometry, progress):
     """Run ``options.fine`` (resolved, not "auto") on top of the coarse fit; returns its FitResult.
@@ -227,7 +241,7 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
          else float(np.average(stiffness_E, weights=tet_signed_volumes(mesh.points, mesh.tets))))
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
-                                           spacing_mm=options.field_spacing_mm or max(2.5 * size, 0.12 * length),
+                                           spacing_mm=_field_spacing(options, size, length),
                                            shifts=options.hilum == "translate", progress=progress)
     if method == "springs":
         return fitting.fine_springs(stiffness, mesh, boundary, surf, target, coarse, coarse_load,
@@ -255,12 +269,14 @@ def _neo_hookean_interior(mesh: TetMesh, u: np.ndarray, facets: np.ndarray, E, n
                                               prescribed=u.ravel(), n_steps=1, initial=u.ravel(),
                                               method=options.solver, progress=progress).reshape(-1, 3)
     except RuntimeError as exc:
-        raise InputError(f"the neo-Hookean interior did not converge ({exc}); use --material linear") from exc
+        raise InputError(f"the neo-Hookean interior did not converge by Newton from the linear solution ({exc}); "
+                         "use --material linear") from exc
     change = np.linalg.norm(relaxed - u, axis=1)
     gradient = mechanics.displacement_gradient(mesh, relaxed)
     strain = strain_measures(gradient, green_lagrange=options.green_lagrange)
     log.info("neo-Hookean interior: displacement changed by at most %.3f mm (mean %.3f mm)", change.max(), change.mean())
-    return relaxed, gradient, strain, {"max_interior_change_mm": float(change.max()),
+    return relaxed, gradient, strain, {"interior": "re-solved from the fitted boundary displacement",
+                                       "max_interior_change_mm": float(change.max()),
                                        "mean_interior_change_mm": float(change.mean())}
 
 
@@ -442,6 +458,9 @@ def register(
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     if options.fine == "auto":
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else "pressure-field")
+    if options.field_spacing_mm is not None and options.fine != "pressure-field":
+        raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
+                         f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
     stages = _Stages(STAGES, progress)
     E, nu = options.youngs_modulus_kpa, options.poisson_ratio
 
@@ -508,8 +527,15 @@ def register(
             "--allow-inverted to keep the result anyway")
     material_info = {}
     if options.material == "neo-hookean":
-        u, gradient, element_strain, material_info = _neo_hookean_interior(
-            mesh, u, facets, element_E, nu, options, stages.sub)
+        if n_inverted:
+            raise InputError(f"{n_inverted} elements are inverted after the fit, where the neo-Hookean model is "
+                             "undefined (J <= 0), so --allow-inverted cannot be combined with --material "
+                             "neo-hookean: use --material linear, or --fine pressure-field or a larger --mesh-size")
+        if options.fine == "image":
+            material_info = {"interior": "the image step's displacement, kept; the stress is evaluated on it"}
+        else:
+            u, gradient, element_strain, material_info = _neo_hookean_interior(
+                mesh, u, facets, element_E, nu, options, stages.sub)
         element_stress = mechanics.neo_hookean_stress(gradient, element_E, nu)
     else:
         element_stress = mechanics.linear_stress(gradient, element_E, nu)
@@ -545,7 +571,8 @@ def register(
         "options": {"mesh_size_mm": size, "E_kPa": E, "nu": nu, "fine": options.fine,
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
                     "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
-                    "regional_E_kPa": regional, "material": options.material, "material_info": material_info},
+                    "regional_E_kPa": regional, "material": options.material, "material_info": material_info,
+                    "field_spacing_mm": options.field_spacing_mm},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

@@ -376,7 +376,8 @@ def output_names(prefix: str = "LungFEReg", strain_outputs: Iterable[str] = STRA
 
     Keys: ``folder``, ``ee_mesh``, ``ei_mesh`` (predicted EI boundary surface), ``ei_surface`` (true
     EI surface), ``transform``, ``summary_table``, ``comparison_table`` and ``strain_<name>`` for
-    each strain output (``strain_xx``, ``strain_J``, ``strain_E_xx``, ...)."""
+    each gridded output (``strain_xx``, ``strain_J``, ``strain_E_xx``, ..., and the stresses
+    ``strain_stress_mean``, ``strain_von_mises``, whose nodes are named ``<prefix>_stress_mean``...)."""
     p = re.sub(r"\s+", "_", (prefix or "").strip()) or "LungFEReg"
     names = {
         "folder": p,

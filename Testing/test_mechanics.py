@@ -347,6 +347,39 @@ def test_neo_hookean_from_an_initial_state_relaxes_only_the_free_dofs():
     assert np.abs(relaxed - linear).max() > 1e-4  # and not the linear one
 
 
+
+def test_neo_hookean_ramps_the_fixed_dofs_from_the_initial_state(monkeypatch):
+    """With initial != prescribed and three steps, the fixed dofs go from the initial values to
+    the prescribed ones in equal thirds (not from zero), and end on the prescribed values."""
+    mesh = shell_octant_mesh(2, 1.0, 2.0)
+    p = mesh.points
+    inner = np.flatnonzero(np.isclose(np.linalg.norm(p, axis=1), 1.0))
+    dofs = M.node_dofs(np.unique(outward_facets(mesh)))
+    start, target = np.zeros(3 * mesh.n_nodes), np.zeros(3 * mesh.n_nodes)
+    start.reshape(-1, 3)[inner] = 0.1 * p[inner]
+    target.reshape(-1, 3)[inner] = 0.25 * p[inner]
+    visited, real_make_solver = [], M.make_solver
+
+    def recording(*args, **kwargs):
+        solver = real_make_solver(*args, **kwargs)
+        solve = solver.solve
+
+        def solve_and_record(b, prescribed=None):
+            visited.append(prescribed[dofs].copy())  # the increment of the fixed dofs
+            return solve(b, prescribed=prescribed)
+
+        solver.solve = solve_and_record
+        return solver
+
+    monkeypatch.setattr(M, "make_solver", recording)
+    u = M.solve_neo_hookean(mesh, 1.0, 0.3, dofs, np.zeros(3 * mesh.n_nodes), prescribed=target, n_steps=3,
+                            initial=start)
+    positions = start[dofs] + np.cumsum(visited, axis=0)
+    reached = [k for k in (1, 2, 3) if np.any(np.all(np.isclose(positions, start[dofs] + k / 3 * (target[dofs] - start[dofs]),
+                                                              atol=1e-12), axis=1))]
+    assert reached == [1, 2, 3] and np.allclose(u[dofs], target[dofs], atol=1e-12)
+
+
 def test_thick_sphere_converges_to_lame_solution():
     a, b, E, nu, pressure = 1.0, 2.0, 1.0, 0.3, 0.1
     errors, sizes = [], []

@@ -490,6 +490,64 @@ def test_neo_hookean_material_keeps_the_fitted_surface_and_relaxes_the_interior(
         RegistrationOptions(material="mooney").validated()
 
 
+def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(cases):
+    """After the image step the fitted displacement is kept bit for bit (its interior comes from
+    the CTs) and only the stress is the neo-Hookean one; with a stiffness map the neo-Hookean
+    stress uses each tet's own modulus."""
+    case = cases("lps")
+    kwargs = dict(fixed_mask=case.fixed_mask, ee_ct=case.ee_ct, ei_ct=case.ei_ct)
+    linear, nh = (pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                                    RegistrationOptions(mesh_size_mm=COARSE, fine="image", material=m), **kwargs)
+                  for m in ("linear", "neo-hookean"))
+    assert np.array_equal(nh.displacement, linear.displacement)
+    assert "kept" in nh.summary["options"]["material_info"]["interior"]
+    gradient = mechanics.displacement_gradient(nh.ee_mesh, nh.displacement)
+    np.testing.assert_allclose(nh.element_strain["stress_mean"],
+                               mechanics.neo_hookean_stress(gradient, 1.0, 0.3)["stress_mean"], rtol=1e-12)
+    z = case.geometry.voxel_centres_lps()[..., 2]
+    labels = np.where(z > np.median(z[case.ee_mask]), 2, 1)
+    regional = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                                 RegistrationOptions(mesh_size_mm=COARSE, fine="pressure-field", material="neo-hookean",
+                                                     regional_moduli_kpa=((2, 4.0),)),
+                                 fixed_mask=case.fixed_mask, stiffness_labels=labels)
+    E = regional.element_youngs_modulus_kpa
+    assert set(np.unique(E)) == {1.0, 4.0}
+    gradient = mechanics.displacement_gradient(regional.ee_mesh, regional.displacement)
+    np.testing.assert_allclose(regional.element_strain["von_mises"],
+                               mechanics.neo_hookean_stress(gradient, E, 0.3)["von_mises"], rtol=1e-12)
+
+
+def test_neo_hookean_material_refuses_inverted_elements_and_field_spacing_is_checked(cases, monkeypatch):
+    """--allow-inverted keeps a folded linear result, but the neo-Hookean model is undefined there:
+    refused with a message naming both options. --field-spacing finer than the mesh, or with a
+    fine step that has no pressure field, is refused before any work."""
+    case = cases("lps")
+    real_fine_step = pipeline._fine_step
+
+    def folding(*args, **kwargs):  # the fit, then one interior node pushed through its neighbours
+        result = real_fine_step(*args, **kwargs)
+        mesh = args[1]
+        interior = np.setdiff1d(np.arange(mesh.n_nodes), np.unique(args[2].facets))
+        result.displacement[interior[0]] += 5.0 * COARSE
+        return result
+
+    monkeypatch.setattr(pipeline, "_fine_step", folding)
+    options = dict(mesh_size_mm=COARSE, fine="none", allow_inverted=True)
+    folded = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                               RegistrationOptions(**options), fixed_mask=case.fixed_mask)
+    assert folded.summary["mesh"]["inverted_elements"] > 0
+    with pytest.raises(InputError, match="--allow-inverted cannot be combined with --material neo-hookean"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(material="neo-hookean", **options), fixed_mask=case.fixed_mask)
+    monkeypatch.setattr(pipeline, "_fine_step", real_fine_step)
+    for fine, spacing, message in (("pressure-field", 0.5 * COARSE, "finer than the mesh"),
+                                   ("springs", 10.0, "but the fine step is 'springs'")):
+        with pytest.raises(InputError, match=message):
+            pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                              RegistrationOptions(mesh_size_mm=COARSE, fine=fine, field_spacing_mm=spacing),
+                              fixed_mask=case.fixed_mask)
+
+
 # --------------------------------------------------------------------------- 10. accuracy guard
 
 def test_accuracy_regression_guard(runs, cases):
