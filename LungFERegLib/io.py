@@ -24,7 +24,8 @@ import SimpleITK as sitk
 from .geometry import ImageGeometry
 
 log = logging.getLogger(__name__)
-#: File in a temporary output folder naming the process that writes it ("host pid").
+#: File in a temporary output folder naming the process that writes it ("HOST PID IDENTITY",
+#: IDENTITY from ``process_identity`` or "-").
 OWNER_FILE = ".lungfereg-owner"
 
 IMAGE_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd")
@@ -95,6 +96,12 @@ def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.nda
     return mask, geometry
 
 
+def holds_integers(values: np.ndarray) -> bool:
+    """Whether an image holds only integer values: any integer dtype does, floats must be whole."""
+    values = np.asarray(values)
+    return values.dtype.kind in "iub" or (values.dtype.kind == "f" and bool(np.all(np.mod(values, 1) == 0)))
+
+
 def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
     """Read a label image (k, j, i) with its geometry, in its own dtype; InputError when the file
     holds a vector image, non-integer values (a CT or a probability map, not labels) or labels
@@ -102,11 +109,11 @@ def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry
     array, geometry = read_image(path)
     if array.ndim != 3:
         raise InputError(f"{path}: a label image must be a scalar image, this one has {array.shape[-1]} components")
-    if array.dtype.kind == "f" and not np.all(np.mod(array, 1) == 0):
-        raise InputError(f"{path}: holds non-integer values, so it is not a label image; export the "
-                         "segmentation as a labelmap")
     if array.dtype.kind not in "iubf":
         raise InputError(f"{path}: pixel type {array.dtype} is not a label type; export an integer labelmap")
+    if not holds_integers(array):
+        raise InputError(f"{path}: holds non-integer values, so it is not a label image; export the "
+                         "segmentation as a labelmap")
     if array.dtype == np.uint64 and array.max() > np.iinfo(np.int64).max:
         raise InputError(f"{path}: labels above {np.iinfo(np.int64).max} are not supported; renumber the labels")
     return array, geometry

@@ -115,7 +115,6 @@ def lame_parameters(E: float | np.ndarray, nu: float | np.ndarray) -> tuple[np.n
     return E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), E / (2.0 * (1.0 + nu))
 
 
-
 #: Names of the stress outputs (per tet, kPa): Cauchy stress components in world axes (LPS), the
 #: mean stress tr(sigma)/3 (tension positive) and the von Mises stress.
 STRESS_NAMES = ("stress_xx", "stress_yy", "stress_zz", "stress_xy", "stress_xz", "stress_yz",
@@ -144,11 +143,11 @@ def neo_hookean_stress(grad_u: np.ndarray, E: float | np.ndarray, nu: float | np
     more between expiration and inspiration); it equals the linear stress to first order."""
     lam, mu = lame_parameters(E, nu)
     F = grad_u + np.eye(3)
-    J = np.linalg.det(F)
+    J = determinant(F)
     if np.any(J <= 0):
         raise InputError(f"{int(np.sum(J <= 0))} elements are inverted (J <= 0): no neo-Hookean stress there")
     B = F @ np.swapaxes(F, -1, -2)
-    sigma = ((mu[..., None, None] if np.ndim(mu) else mu) * (B - np.eye(3))
+    sigma = (mu[..., None, None] * (B - np.eye(3))
              + (lam * np.log(J))[..., None, None] * np.eye(3)) / J[..., None, None]
     return _stress_outputs(sigma)
 
@@ -161,6 +160,7 @@ def _stress_outputs(sigma: np.ndarray) -> dict[str, np.ndarray]:
     out["stress_mean"] = mean
     out["von_mises"] = np.sqrt(1.5 * np.sum(deviator * deviator, axis=(-2, -1)))
     return out
+
 
 # --------------------------------------------------------------------------------------------
 # Stiffness (scikit-fem)

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import distance, fitting, masks, mechanics, meshing, pardiso, regions, resample, surfaces
 from .geometry import TENSOR_COMPONENTS, ImageGeometry
-from .io import InputError
+from .io import InputError, holds_integers
 from .mesh import TetMesh, boundary_facets, tet_signed_volumes
 from .strain import strain_measures
 
@@ -280,12 +280,6 @@ def _neo_hookean_interior(mesh: TetMesh, u: np.ndarray, facets: np.ndarray, E, n
                                        "mean_interior_change_mm": float(change.mean())}
 
 
-def _holds_integers(values: np.ndarray) -> bool:
-    """Whether an image holds only integer values (any integer dtype does; floats must be whole)."""
-    values = np.asarray(values)
-    return values.dtype.kind in "iub" or bool(np.all(np.mod(values, 1) == 0))
-
-
 def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndarray | None,
                     geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
     """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
@@ -451,7 +445,7 @@ def register(
     if stiffness_labels is not None and tuple(np.shape(stiffness_labels)) != tuple(stiffness_geometry.array_shape):
         raise InputError(f"the stiffness label map has shape {np.shape(stiffness_labels)} but its geometry expects "
                          f"(k, j, i) = {stiffness_geometry.array_shape}")
-    if stiffness_labels is not None and not _holds_integers(stiffness_labels):
+    if stiffness_labels is not None and not holds_integers(stiffness_labels):
         raise InputError("the stiffness map is not a label map (it holds non-integer values); give an integer "
                          "label image, e.g. a segmentation exported as a labelmap")
     if options.fine == "image" and (ee_ct is None or ei_ct is None):
