@@ -403,8 +403,8 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
         if not missing:
             return
         if not slicer.util.confirmOkCancelDisplay(
-                "LungFEReg needs these Python packages, which are not installed yet:\n\n"
-                + "\n".join(missing) + "\n\nInstall them now into Slicer's Python?",
+                "LungFEReg needs these Python packages, which are not installed yet or are too old:\n\n"
+                + "\n".join(missing) + "\n\nInstall or upgrade them now in Slicer's Python?",
                 "LungFEReg - Install Python Packages"):
             raise RuntimeError("LungFEReg cannot run without: " + ", ".join(missing))
         slicer.util.pip_install(missing)

@@ -421,16 +421,34 @@ def _applies_here(line: str) -> bool:
     return Marker(line.split(";", 1)[1].strip()).evaluate()
 
 
+def _satisfies(line: str, installed: str) -> bool:
+    """Whether an installed version meets the requirement line's specifiers (``>=3.8``); True
+    when the line has none, when ``packaging`` is missing, or when the version cannot be parsed."""
+    try:
+        from packaging.requirements import InvalidRequirement, Requirement
+        from packaging.version import InvalidVersion
+    except ImportError:
+        return True
+    try:
+        return Requirement(line).specifier.contains(installed, prereleases=True)
+    except (InvalidRequirement, InvalidVersion):
+        return True
+
+
 def missing_distributions(requirements: list[tuple[str, str]]) -> list[str]:
-    """Requirement lines for this platform whose distribution is not installed in this Python
-    (version specifiers are not checked; that is pip's job)."""
+    """Requirement lines for this platform whose distribution is not installed in this Python or
+    is older than the line allows (e.g. threadpoolctl 3.5 against ``threadpoolctl>=3.8``), so that
+    ``pip install LINE`` installs or upgrades it."""
     missing = []
     for name, line in requirements:
         if not _applies_here(line):
             continue
         try:
-            importlib.metadata.version(name)
+            installed = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
+            missing.append(line)
+            continue
+        if not _satisfies(line, installed):
             missing.append(line)
     return missing
 

@@ -319,6 +319,17 @@ def test_requirements_parsing_and_missing():
     assert sa.missing_distributions(marked) == ['absent-dist-b>=1; python_version >= "3"']
 
 
+def test_installed_but_too_old_distributions_count_as_missing():
+    import importlib.metadata
+
+    numpy_version = importlib.metadata.version("numpy")
+    major = int(numpy_version.split(".")[0])
+    reqs = sa.parse_requirements(f"numpy>={major + 100}.0\nnumpy>={major}.0\n"
+                                 f'numpy>={major + 100}.0; sys_platform == "no-such-os"\n')
+    # too old for the first line (pip must upgrade it), new enough for the second, other platform
+    assert sa.missing_distributions(reqs) == [f"numpy>={major + 100}.0"]
+
+
 def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
     from LungFERegLib.image_fit import OFFSET_WARNING_HU
 
