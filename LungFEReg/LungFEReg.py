@@ -22,8 +22,8 @@ import qt
 import vtk
 
 import slicer
-from slicer import (vtkMRMLMarkupsFiducialNode, vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode,
-                    vtkMRMLTransformNode)
+from slicer import (vtkMRMLLabelMapVolumeNode, vtkMRMLMarkupsFiducialNode, vtkMRMLScalarVolumeNode,
+                    vtkMRMLSegmentationNode, vtkMRMLTransformNode)
 from slicer.parameterNodeWrapper import WithinRange, parameterNodeWrapper
 from slicer.ScriptedLoadableModule import (ScriptedLoadableModule, ScriptedLoadableModuleLogic,
                                            ScriptedLoadableModuleTest, ScriptedLoadableModuleWidget)
@@ -123,6 +123,16 @@ class FineMethod(enum.Enum):
         return self.value
 
 
+class Material(enum.Enum):
+    """Material of the interior and of the stress reported (LungFERegLib.pipeline.MATERIALS)."""
+
+    LINEAR = "linear"
+    NEO_HOOKEAN = "neo-hookean"
+
+    def label(self) -> str:
+        return self.value
+
+
 class Solver(enum.Enum):
     """Linear solver choice passed to the library."""
 
@@ -155,6 +165,10 @@ class LungFERegParameterNode:
     poissonRatio: Annotated[float, WithinRange(0.0, 0.499)] = 0.3
     meshSizeMm: Annotated[float, WithinRange(0.0, 50.0)] = 0.0
     fineMethod: FineMethod = FineMethod.AUTO
+    material: Material = Material.LINEAR
+    fieldSpacingMm: Annotated[float, WithinRange(0.0, 500.0)] = 0.0
+    stiffnessMap: vtkMRMLLabelMapVolumeNode
+    regionalModuli: str = ""
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
     hilumTranslate: bool = False
@@ -412,10 +426,11 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
     # --- inputs -----------------------------------------------------------------------------
 
     @staticmethod
-    def referenceGeometry(referenceVolume):
+    def referenceGeometry(referenceVolume, what: str = "reference CT volume"):
         """LPS ImageGeometry of a volume node (its IJK-to-RAS matrix and array shape)."""
         if referenceVolume is None or referenceVolume.GetImageData() is None:
-            raise InputError("select a reference CT volume with image data (it defines the output grid)")
+            role = " (it defines the output grid)" if what == "reference CT volume" else ""
+            raise InputError(f"select a {what} with image data{role}")
         matrix = vtk.vtkMatrix4x4()
         referenceVolume.GetIJKToRASMatrix(matrix)
         shape = tuple(reversed(referenceVolume.GetImageData().GetDimensions()))
@@ -464,6 +479,7 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
         from LungFERegLib import pipeline
 
         p = parameterNode
+        regionalModuli = slicer_adapter.regional_moduli_from_gui(p.stiffnessMap is not None, p.regionalModuli)
         options = pipeline.RegistrationOptions(
             mesh_size_mm=p.meshSizeMm if p.meshSizeMm > 0 else None,
             youngs_modulus_kpa=p.youngsModulusKPa,
@@ -473,6 +489,9 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             green_lagrange=p.greenLagrange,
             hilum="translate" if p.hilumTranslate else "fixed",
             fit_hu_offset=p.fitHuOffset,
+            material=p.material.value,
+            field_spacing_mm=p.fieldSpacingMm if p.fieldSpacingMm > 0 else None,
+            regional_moduli_kpa=regionalModuli,
         )
         return self.process(
             p.eeSegmentation, p.eeSegmentId, p.eiSegmentation, p.eiSegmentId, p.referenceVolume,
@@ -481,20 +500,23 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             registrationTransform=p.registrationTransform, progress=progress,
             registrationFile=p.registrationFile or None, registrationInverse=p.registrationInverse,
             diaphragmSegmentation=p.diaphragmSegmentation, diaphragmSegmentId=p.diaphragmSegmentId or None,
-            eiVolume=p.eiVolume, outputPrefix=p.outputPrefix, createStrainVolumes=p.createStrainVolumes,
-            createModels=p.createModels, createTransform=p.createTransform)
+            eiVolume=p.eiVolume, stiffnessMap=p.stiffnessMap, outputPrefix=p.outputPrefix,
+            createStrainVolumes=p.createStrainVolumes, createModels=p.createModels,
+            createTransform=p.createTransform)
 
     def process(self, eeSegmentation, eeSegmentId, eiSegmentation, eiSegmentId, referenceVolume,
                 fixedSegmentation=None, fixedSegmentId=None, fixedMarkups=None, fixedRadiusMm=5.0,
                 options=None, registrationTransform=None, progress=None, *,
                 registrationFile=None, registrationInverse=False, diaphragmSegmentation=None,
-                diaphragmSegmentId=None, eiVolume=None, outputPrefix="LungFEReg",
+                diaphragmSegmentId=None, eiVolume=None, stiffnessMap=None, outputPrefix="LungFEReg",
                 createStrainVolumes=True, createModels=True, createTransform=True) -> dict:
         """Fit the FE model to an EE/EI segment pair and create output nodes (inputs are never
         modified).
 
         Segment IDs may also be segment names. Masks are read on ``referenceVolume``'s grid, which
         is also the output grid. ``options``: ``LungFERegLib.pipeline.RegistrationOptions``.
+        ``stiffnessMap``: a label map volume (any grid) whose labels ``options.regional_moduli_kpa``
+        gives Young's moduli (regional stiffness, e.g. emphysema).
         ``progress(fraction, message)`` may raise ``pipeline.Cancelled`` to stop; nothing is
         created then. Returns {key: node} with keys from ``slicer_adapter.output_names`` plus
         ``result`` (the library's RegistrationResult, LPS) and ``comparison`` (dict or None).
@@ -526,9 +548,12 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
                 raise InputError("the image fine step needs the EI CT volume (and the reference volume as the EE CT)")
             images = {"ee_ct": slicer.util.arrayFromVolume(referenceVolume).astype(np.float32),
                       "ei_ct": slicer.util.arrayFromVolume(eiVolume).astype(np.float32),
-                      "ei_ct_geometry": self.referenceGeometry(eiVolume)}
+                      "ei_ct_geometry": self.referenceGeometry(eiVolume, "EI CT volume")}
         if registrationTransform is not None and registrationFile:
             raise InputError("give either a registration transform node or a field file, not both")
+        if stiffnessMap is not None:
+            images["stiffness_labels"] = np.array(slicer.util.arrayFromVolume(stiffnessMap))
+            images["stiffness_geometry"] = self.referenceGeometry(stiffnessMap, "stiffness map")
 
         result = pipeline.register(
             eeMask, geometry, eiMask, geometry, options=options,
@@ -632,12 +657,13 @@ def segmentationFromMask(mask, ijkToRas, nodeName, segmentName, referenceVolume=
 
 
 def _addStrainVolume(values, lungMask, ijkToRas, nodeName, strainName):
-    """Scalar volume on the reference grid with a diverging colour map centred on the neutral value."""
+    """Scalar volume on the reference grid: a diverging colour map centred on the neutral value for
+    signed outputs, a sequential one from 0 for the von Mises stress."""
     node = slicer.util.addVolumeFromArray(np.asarray(values, dtype=np.float32), ijkToRas, nodeName)
     node.CreateDefaultDisplayNodes()
-    window, level = slicer_adapter.display_window_level(values, lungMask, slicer_adapter.strain_display_centre(strainName))
+    diverging, window, level = slicer_adapter.volume_display(strainName, values, lungMask)
     display = node.GetDisplayNode()
-    display.SetAndObserveColorNodeID(DIVERGING_COLOR_NODE_ID)
+    display.SetAndObserveColorNodeID(DIVERGING_COLOR_NODE_ID if diverging else SEQUENTIAL_COLOR_NODE_ID)
     display.AutoWindowLevelOff()
     display.SetWindowLevel(window, level)
     node.SetAttribute("LungFEReg.Quantity", strainName)
@@ -746,6 +772,8 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.test_LungFERegPhantomEndToEnd()
         self.setUp()
         self.test_LungFERegCancel()
+        self.setUp()
+        self.test_LungFERegParameterNodeStiffnessMaterial()
 
     def _ensureDependencies(self):
         # pip_ensure skips installing under --testing, so the test installs explicitly.
@@ -822,6 +850,43 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.assertGreater(table.GetNumberOfRows(), 5)
         self.assertEqual(table.GetTable().GetColumnName(0), "Quantity")
         self.delayDisplay("End-to-end test passed")
+
+    def test_LungFERegParameterNodeStiffnessMaterial(self):
+        """The GUI path (parameter node -> processParameterNode): a label map volume makes the
+        superior half 10x stiffer, with the neo-Hookean material; the stiff half expands less."""
+        self.delayDisplay("Regional stiffness and neo-Hookean material from the parameter node")
+        self._ensureDependencies()
+        logic = LungFERegLogic()
+        inputs = logic.loadPhantom()
+        ct = inputs["ee_ct"]
+        geometry = logic.referenceGeometry(ct)
+        zRas = slicer_adapter.voxel_centres_ras(geometry)[:, 2].reshape(geometry.array_shape)
+        eeMask = slicer.util.arrayFromSegmentBinaryLabelmap(inputs["ee_segmentation"], inputs["ee_segment_id"], ct) > 0
+        zCut = float(np.median(zRas[eeMask]))
+        labels = np.where(zRas > zCut, 2, 1).astype(np.int16)
+        labelMap = slicer.util.addVolumeFromArray(labels, slicer_adapter.ijk_to_ras_from_geometry(geometry),
+                                                  "stiffness labels", "vtkMRMLLabelMapVolumeNode")
+        p = logic.getParameterNode()
+        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
+        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
+        p.referenceVolume = ct
+        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.NONE, False
+        p.material = Material.NEO_HOOKEAN
+        p.stiffnessMap, p.regionalModuli = labelMap, "2=10"
+        p.createModels = p.createTransform = False
+        result = logic.processParameterNode(p)["result"]
+        options = result.summary["options"]
+        self.assertEqual(options["material"], "neo-hookean")
+        self.assertEqual(options["regional_E_kPa"]["2"]["E_kPa"], 10.0)
+        # superior in RAS is superior in LPS too (z is not flipped)
+        upper = result.ee_mesh.points[result.ee_mesh.tets].mean(axis=1)[:, 2] > zCut
+        J = result.element_strain["J"]
+        self.assertLess(float(np.mean(J[upper] - 1)), float(np.mean(J[~upper] - 1)))
+        p.regionalModuli = ""
+        with self.assertRaises(InputError):  # a map without moduli is refused, naming both widgets
+            logic.processParameterNode(p)
+        self.delayDisplay("Parameter node test passed")
 
     def test_LungFERegCancel(self):
         self.delayDisplay("Checking cancel")

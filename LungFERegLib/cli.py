@@ -224,12 +224,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def label_modulus(text: str) -> tuple[int, float]:
     """Parse one ``--regional-E`` item, LABEL=KPA (e.g. ``2=0.5``)."""
-    label, _, value = text.partition("=")
+    from .pipeline import parse_regional_moduli
+
     try:
-        return int(label), float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not LABEL=KPA (e.g. 2=0.5: label 2 of the stiffness map "
-                                         "at 0.5 kPa)") from None
+        parsed = parse_regional_moduli(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if len(parsed) != 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not one LABEL=KPA item (e.g. 2=0.5)")
+    return parsed[0]
 
 
 def add_regional_stiffness_option(p: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -100,6 +101,25 @@ class RegistrationOptions:
         if self.regional_moduli_kpa:
             mechanics_check(np.array([E for _, E in self.regional_moduli_kpa], dtype=float), self.poisson_ratio)
         return self
+
+
+def parse_regional_moduli(text: str) -> tuple[tuple[int, float], ...]:
+    """``"1=0.5, 2=3"`` (items LABEL=KPA, separated by commas, semicolons or spaces) ->
+    ((1, 0.5), (2, 3.0)), the form of ``RegistrationOptions.regional_moduli_kpa``. "" gives ().
+    Raises InputError naming the item that is not LABEL=KPA."""
+    items = []
+    for item in re.split(r"[,;\s]+", text.strip()):
+        if not item:
+            continue
+        label, equals, value = item.partition("=")
+        try:
+            if not equals:
+                raise ValueError
+            items.append((int(label), float(value)))
+        except ValueError:
+            raise InputError(f"{item!r} is not LABEL=KPA (e.g. 2=0.5: label 2 of the stiffness map at "
+                             "0.5 kPa)") from None
+    return tuple(items)
 
 
 @dataclass

@@ -267,6 +267,26 @@ def strain_display_centre(name: str) -> float:
     return 1.0 if name == "J" else 0.0
 
 
+#: Outputs that are never negative: shown from 0 with a sequential colour map, not a diverging one.
+NONNEGATIVE_OUTPUTS = ("von_mises",)
+
+
+def volume_display(name: str, values: np.ndarray, mask: np.ndarray | None = None,
+                   percentile: float = 99.0) -> tuple[bool, float, float]:
+    """How to show an output volume: (diverging, window, level). Signed outputs (strain
+    components, J, principal strains, the mean stress) get a diverging map centred on their
+    neutral value (``display_window_level``); ``NONNEGATIVE_OUTPUTS`` (von Mises stress) a
+    sequential one from 0 to the ``percentile`` of their values inside ``mask``."""
+    if name not in NONNEGATIVE_OUTPUTS:
+        return (True, *display_window_level(values, mask, strain_display_centre(name), percentile))
+    v = np.asarray(values, dtype=float)
+    v = v[np.asarray(mask, dtype=bool)] if mask is not None else v
+    v = v[np.isfinite(v)]
+    top = float(np.percentile(v, percentile)) if v.size else 0.0
+    top = top if top > 0 else 1e-3
+    return False, top, 0.5 * top
+
+
 def strain_array_name(name: str) -> str:
     """Name of a strain output on a Slicer model/volume: tensor components get an ``eps_`` prefix
     (``xx`` -> ``eps_xx``); ``J``, ``e1..e3`` and Green-Lagrange ``E_..`` keep their names."""
@@ -391,6 +411,24 @@ def output_names(prefix: str = "LungFEReg", strain_outputs: Iterable[str] = STRA
     for name in strain_outputs:
         names[f"strain_{name}"] = f"{p}_{strain_array_name(name)}"
     return names
+
+
+# --- regional stiffness from the GUI -------------------------------------------------------------
+
+def regional_moduli_from_gui(map_selected: bool, moduli_text: str) -> tuple[tuple[int, float], ...]:
+    """The module's "Stiffness map" selector and "Regional moduli" text (``"1=0.5, 2=3"``: label of
+    the map = Young's modulus in kPa) -> ``RegistrationOptions.regional_moduli_kpa``. Raises
+    InputError, worded for the GUI, when only one of the two is given or an item is malformed."""
+    from .pipeline import parse_regional_moduli
+
+    moduli = parse_regional_moduli(moduli_text)
+    if map_selected and not moduli:
+        raise InputError("a stiffness map is selected but no regional moduli are given: type LABEL=KPA "
+                         "pairs into 'Regional moduli' (e.g. 1=0.5 for a softer label 1), or clear the map")
+    if moduli and not map_selected:
+        raise InputError("regional moduli are given but no stiffness map is selected: select the label "
+                         "map whose labels they name, or clear 'Regional moduli'")
+    return moduli
 
 
 # --- dependencies --------------------------------------------------------------------------------

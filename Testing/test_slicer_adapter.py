@@ -233,6 +233,21 @@ def test_display_window_level_is_symmetric_about_centre():
     assert sa.display_window_level(np.zeros(5))[0] > 0  # never a zero window
 
 
+
+def test_von_mises_is_shown_from_zero_and_signed_outputs_about_their_neutral_value():
+    rng = np.random.default_rng(3)
+    stress = rng.uniform(0.0, 2.0, (4, 5, 6))
+    mask = np.zeros(stress.shape, bool)
+    mask[1:3] = True
+    stress[~mask] = 50.0  # outside the lung: must not set the range
+    diverging, window, level = sa.volume_display("von_mises", stress, mask)
+    assert not diverging and level - window / 2 == 0.0
+    assert window == pytest.approx(np.percentile(stress[mask], 99))
+    assert sa.volume_display("stress_mean", stress - 1.0, mask)[0]  # signed: diverging, about 0
+    assert sa.volume_display("J", stress, mask)[2] == 1.0
+    assert sa.volume_display("von_mises", np.zeros(3))[1] > 0  # never a zero window
+
+
 def test_boundary_surface_arrays_reindex_and_values():
     points = np.arange(30, dtype=float).reshape(10, 3)
     facets = np.array([[7, 2, 5], [5, 2, 9]])
@@ -345,3 +360,19 @@ def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
     assert sa.run_notes(summary(-29.0, fitted=-29.0)) == []  # fitted: nothing left to advise
     (note,) = sa.run_notes(summary(0.0, inverted=3))
     assert note.startswith("3 elements are inverted")
+
+
+def test_regional_moduli_from_the_gui_text():
+    from LungFERegLib.pipeline import parse_regional_moduli
+
+    assert parse_regional_moduli(" 1=0.5, 2=3;4=1e1  7=2 ") == ((1, 0.5), (2, 3.0), (4, 10.0), (7, 2.0))
+    assert parse_regional_moduli("") == ()
+    for bad in ("2:5", "a=1", "2=", "1=0.5 3"):
+        with pytest.raises(io.InputError, match="is not LABEL=KPA"):
+            parse_regional_moduli(bad)
+    assert sa.regional_moduli_from_gui(True, "2=10") == ((2, 10.0),)
+    assert sa.regional_moduli_from_gui(False, "  ") == ()
+    with pytest.raises(io.InputError, match="no regional moduli are given"):
+        sa.regional_moduli_from_gui(True, "")
+    with pytest.raises(io.InputError, match="no stiffness map is selected"):
+        sa.regional_moduli_from_gui(False, "1=0.5")

@@ -94,7 +94,7 @@ def test_bound_widgets_match_parameter_types():
     """Each SlicerParameterName names a parameter whose type the widget's connector accepts
     (parameterNodeWrapper picks connectors by exact widget class and unannotated type)."""
     annotations = _parameter_annotations()
-    enums = {"FineMethod", "Solver"}
+    enums = {"FineMethod", "Solver", "Material"}
     accepted = {"QDoubleSpinBox": {"float"}, "QCheckBox": {"bool"}, "QLineEdit": {"str"}, "QComboBox": enums}
     bound = {}
     for name, (cls, element) in _ui_widgets().items():
@@ -124,6 +124,9 @@ def test_enum_values_match_the_library():
                 and getattr(n.targets[0], "id", None) == "FINE_METHODS")
     assert sorted(_enum_values("FineMethod")) == sorted(ast.literal_eval(fine.value))
     assert sorted(_enum_values("Solver")) == ["amg", "auto", "direct"]
+    materials = next(n for n in pipeline.body if isinstance(n, ast.Assign)
+                     and getattr(n.targets[0], "id", None) == "MATERIALS")
+    assert sorted(_enum_values("Material")) == sorted(ast.literal_eval(materials.value))
 
 
 def test_module_level_imports_are_slicer_bundled():
