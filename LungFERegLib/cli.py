@@ -237,8 +237,8 @@ def label_modulus(text: str) -> tuple[int, float]:
 
 def add_regional_stiffness_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--regional-E", nargs="+", type=label_modulus, default=None, metavar="LABEL=KPA",
-                   help="Young's modulus (kPa) of tets whose centroid lies in these labels of the stiffness "
-                        "map, e.g. 1=0.5 (emphysema softer); the other tets keep --E")
+                   help="Young's modulus (kPa) of these labels of the stiffness map, e.g. 1=0.5 (emphysema "
+                        "softer); other labels keep --E, and each tet takes the volume mean over the voxels it covers")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -87,23 +87,55 @@ def check_material(E: float | np.ndarray, nu: float | np.ndarray, n_tets: int | 
                              f"got shape {arr.shape}")
 
 
+def subtet_barycentres(levels: int = 2) -> np.ndarray:
+    """Barycentric coordinates (8**levels, 4) of the centroids of the sub-tetrahedra that
+    ``levels`` rounds of red refinement (Bey's: corners, edge midpoints, the octahedron cut along
+    one diagonal) make of a tetrahedron. The sub-tets have equal volume, so equal weights give an
+    exact rule for linear functions and the volume mean of anything else in the limit."""
+    corners = np.eye(4)[None]  # (sub-tets, 4 corners, 4 barycentric coordinates)
+    for _ in range(levels):
+        x = [corners[:, a] for a in range(4)]
+        m = {(a, b): 0.5 * (x[a] + x[b]) for a in range(4) for b in range(a + 1, 4)}
+        children = ((x[0], m[0, 1], m[0, 2], m[0, 3]), (m[0, 1], x[1], m[1, 2], m[1, 3]),
+                    (m[0, 2], m[1, 2], x[2], m[2, 3]), (m[0, 3], m[1, 3], m[2, 3], x[3]),
+                    (m[0, 1], m[0, 2], m[0, 3], m[1, 3]), (m[0, 1], m[0, 2], m[1, 2], m[1, 3]),
+                    (m[0, 2], m[0, 3], m[1, 3], m[2, 3]), (m[0, 2], m[1, 2], m[1, 3], m[2, 3]))
+        corners = np.concatenate([np.stack(child, axis=1) for child in children])
+    return corners.mean(axis=1)
+
+
 def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
-                    moduli_kpa: dict[int, float], default_kpa: float) -> tuple[np.ndarray, np.ndarray]:
+                    moduli_kpa: dict[int, float], default_kpa: float, levels: int = 2,
+                    chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
     """Young's modulus per tetrahedron from a label image (regional stiffness, e.g. emphysema).
 
     labels: integer (k, j, i) image on ``geometry`` (any grid, spacing and direction; LPS mm).
-    Each tet takes the modulus (kPa) that ``moduli_kpa`` lists for the label of the voxel nearest
-    its centroid, and ``default_kpa`` where that label is not listed or the centroid is off the
-    grid. A tet that straddles two regions takes the one at its centroid, so region boundaries
-    are resolved to about a mesh size. Returns (E (m,) kPa, the label at each tet's centroid (m,),
-    -1 off the grid). Raises InputError for a modulus that is not positive and finite."""
+    A point takes the modulus (kPa) that ``moduli_kpa`` lists for the label of its nearest voxel,
+    and ``default_kpa`` where that label is not listed or the point is off the grid. Each tet
+    takes the mean over the 8**levels sub-tet centroids of ``subtet_barycentres``: the volume mean
+    of E over the tet, which is what exact integration of its stiffness gives (a linear tet's
+    strain is constant and K scales with E). So a tet cut by a region boundary, or lying in a
+    noisy voxel map, gets its volume-weighted modulus, not one voxel's. Returns (E (m,) kPa, the
+    label at each tet's centroid (m,), -1 off the grid). Raises InputError for a modulus that is
+    not positive and finite, or a negative label."""
     check_material(np.array([default_kpa, *moduli_kpa.values()], dtype=float), 0.0)
     if any(int(label) < 0 for label in moduli_kpa):
         raise InputError(f"labels must be non-negative (got {sorted(moduli_kpa)}); -1 marks tets off the map")
-    codes = geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
-    E = np.full(mesh.n_tets, float(default_kpa))
+    voxel_E = np.full(np.shape(labels), float(default_kpa))
     for label, modulus in moduli_kpa.items():  # one vectorised pass per listed label
-        E[codes == int(label)] = float(modulus)
+        voxel_E[labels == int(label)] = float(modulus)
+    voxel_E = voxel_E.ravel()
+    ni, nj, nk = geometry.size
+    weights = subtet_barycentres(levels)
+    E = np.empty(mesh.n_tets)
+    for start in range(0, mesh.n_tets, chunk):  # (chunk, samples) points at a time, in index space
+        corners = geometry.lps_to_index(mesh.points[mesh.tets[start:start + chunk]].reshape(-1, 3))
+        ijk = np.rint(np.matmul(weights, corners.reshape(-1, 4, 3))).astype(np.int64)  # (t, s, 3)
+        i, j, k = np.moveaxis(ijk, -1, 0)
+        inside = (i >= 0) & (i < ni) & (j >= 0) & (j < nj) & (k >= 0) & (k < nk)
+        flat = np.where(inside, (k * nj + j) * ni + i, 0)
+        E[start:start + chunk] = np.where(inside, voxel_E[flat], float(default_kpa)).mean(axis=1)
+    codes = geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
     return E, codes
 
 

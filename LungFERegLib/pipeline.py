@@ -303,7 +303,8 @@ def _neo_hookean_interior(mesh: TetMesh, u: np.ndarray, facets: np.ndarray, E, n
 def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndarray | None,
                     geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
     """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
-    Returns (E, summary record {label: {"E_kPa", "tets", "volume_fraction"}}). InputError when
+    Returns (E, summary record {label: {"E_kPa", "tets", "volume_fraction"}}, the tets counted by
+    the label at their centroid). InputError when
     no listed label reaches a tet (a map on another patient frame, or the wrong labels)."""
     E = options.youngs_modulus_kpa
     if labels is None:

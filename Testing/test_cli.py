@@ -117,9 +117,10 @@ def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
     assert regional["4"]["E_kPa"] == 5.0 and regional["4"]["tets"] > 0
     assert regional["4"]["tets"] + regional["0"]["tets"] == summary["mesh"]["tets"]
     assert summary["inputs"]["stiffness_map"] == str(labels)
-    mesh, _, cells = read_vtu(out / "mesh_ee.vtu")  # each tet's modulus, by the label at its centroid
-    above = mesh.points[mesh.tets].mean(axis=1)[:, 2] > np.median(z) + float(np.linalg.norm(geometry.spacing))
-    below = mesh.points[mesh.tets].mean(axis=1)[:, 2] < np.median(z) - float(np.linalg.norm(geometry.spacing))
+    mesh, _, cells = read_vtu(out / "mesh_ee.vtu")  # each tet's modulus: its volume mean
+    corner_z = mesh.points[mesh.tets][..., 2]
+    above = corner_z.min(axis=1) > np.median(z) + float(np.linalg.norm(geometry.spacing))
+    below = corner_z.max(axis=1) < np.median(z) - float(np.linalg.norm(geometry.spacing))
     assert np.all(cells["youngs_modulus_kPa"][above] == 5.0) and np.all(cells["youngs_modulus_kPa"][below] == 2.5)
     assert {"stress_mean", "von_mises", "stress_xz"} <= set(cells)
     mean_stress, _ = read_image(out / "stress_mean.nii.gz")

@@ -258,9 +258,9 @@ def test_layered_bar_regional_stiffness():
 
 @pytest.mark.parametrize("direction", ["identity", "oblique"])
 def test_layered_bar_with_moduli_from_a_label_map(direction):
-    """regional_moduli reads each tet's label at its centroid on a label map of its own grid
-    (anisotropic voxels, oblique axes, LPS): the layered bar built from it is exact again, and
-    the tets off the map keep the default modulus."""
+    """regional_moduli reads the labels on a label map of its own grid (anisotropic voxels,
+    oblique axes, LPS): the layered bar built from it is exact again (its layers meet at element
+    faces), tets off the map keep the default modulus and tets partly on it get one in between."""
     from conftest import grid_around, rotation
 
     mesh = box_mesh((2, 2, 8), (1.0, 1.0, 4.0))
@@ -272,11 +272,50 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
     assert layered_bar(mesh, E)[0] < 1e-10
     small = grid_around((0.5, 0.5, 1.0), 0.6, (0.03, 0.05, 0.04), axes.ravel())  # covers part of the bar only
     E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: 1.0}, default_kpa=50.0)
-    assert np.all(E[codes == -1] == 50.0) and np.all(E[codes == 7] == 1.0) and 0 < np.sum(codes == 7) < mesh.n_tets
+    corners = small.lps_to_index(mesh.points[mesh.tets].reshape(-1, 3)).reshape(-1, 4, 3)
+    size = np.asarray(small.size)
+    on_map = np.all((corners > 0) & (corners < size - 1), axis=(1, 2))
+    off_map = np.any(np.all(corners < -0.5, axis=1) | np.all(corners > size - 0.5, axis=1), axis=1)
+    assert on_map.any() and off_map.any()
+    assert np.all(E[on_map] == 1.0) and np.all(E[off_map] == 50.0)
+    assert np.all((E >= 1.0) & (E <= 50.0)) and 0 < np.sum(codes == 7) < mesh.n_tets
     with pytest.raises(InputError, match="Young's modulus"):
         M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
     with pytest.raises(InputError, match="non-negative"):
         M.regional_moduli(mesh, labels, grid, {-1: 2.0}, default_kpa=1.0)
+
+
+def test_subtet_rule_is_exact_for_linear_and_converges_for_quadratic_functions():
+    """The sub-tet centroids of subtet_barycentres, equally weighted: exact means of the
+    barycentric coordinates (1/4), and second moments that approach the exact 1/10 and 1/20
+    (uniform density on a tet) four times closer per level, as equal-volume cells must."""
+    errors = []
+    for levels in range(4):
+        b = M.subtet_barycentres(levels)
+        assert b.shape == (8 ** levels, 4) and np.allclose(b.sum(axis=1), 1.0) and b.min() > 0
+        np.testing.assert_allclose(b.mean(axis=0), 0.25, atol=1e-15)
+        errors.append([np.mean(b[:, 3] ** 2) - 0.1, np.mean(b[:, 0] * b[:, 1]) - 0.05])
+    ratios = np.abs(np.array(errors[:-1]) / np.array(errors[1:]))[1:]  # asymptotic from level 1 on
+    assert np.all((ratios > 3.5) & (ratios < 4.5)), ratios
+
+
+def test_regional_moduli_are_volume_means_over_each_tet():
+    """A noisy label map (voxels ~10x smaller than the tets, E 1 or 3 at random): each tet gets
+    about the mean modulus of the voxels it covers, as a 4000-point Monte Carlo integral over the
+    tet gives it, not the one voxel at its centroid, so the tet-to-tet scatter drops."""
+    from conftest import grid_around, rotation
+
+    mesh = box_mesh((3, 3, 3), (1.5, 1.5, 1.5))
+    grid = grid_around((0.75, 0.75, 0.75), 1.5, (0.05, 0.06, 0.04), rotation([1, 1, 0], 30.0).ravel())
+    labels = np.random.default_rng(4).integers(1, 3, grid.array_shape)
+    E, codes = M.regional_moduli(mesh, labels, grid, {1: 1.0, 2: 3.0}, default_kpa=100.0)
+    # Monte Carlo reference: uniform points in each tet (Dirichlet(1, 1, 1, 1) barycentres)
+    bary = np.random.default_rng(5).dirichlet(np.ones(4), 4000)
+    points = np.einsum("sc,tcx->tsx", bary, mesh.points[mesh.tets]).reshape(-1, 3)
+    reference = 1.0 + 2.0 * (grid.nearest_voxel_values(labels, points) == 2).reshape(mesh.n_tets, -1).mean(axis=1)
+    assert np.max(np.abs(E - reference)) < 0.5 and np.mean(np.abs(E - reference)) < 0.15
+    centroid = np.where(codes == 2, 3.0, 1.0)
+    assert np.std(E) < 0.3 * np.std(centroid)
 
 
 def test_stress_of_known_strains_and_its_invariants_under_rotation():

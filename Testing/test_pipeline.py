@@ -385,7 +385,8 @@ def test_register_calls_overlapping_in_threads_share_one_openblas_limit(caller_l
 def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, cases):
     """Regional stiffness: the superior half of the lungs 10x stiffer, given as a label map on the
     oblique grid while the masks are on the LPS grid. Its tets are the ones whose centroids lie
-    above the cut (to within a voxel), the summary records them, and they expand far less than
+    above the cut (to within a voxel), the summary records them, tets the cut runs through get a
+    modulus in between, and they expand far less than
     the same tets with uniform stiffness while the rest expands more (the lungs still fill the
     EI masks)."""
     case, oblique = cases("lps"), cases("oblique").geometry
@@ -406,7 +407,10 @@ def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, ca
     fields, E = stiff.element_strain, stiff.element_youngs_modulus_kpa
     volume_strain = fields["xx"] + fields["yy"] + fields["zz"]
     np.testing.assert_allclose(fields["stress_mean"], E / (3 * (1 - 2 * 0.3)) * volume_strain, rtol=1e-9, atol=1e-12)
-    assert set(np.unique(E)) == {1.0, 10.0}
+    corner_z = stiff.ee_mesh.points[stiff.ee_mesh.tets][..., 2]
+    assert np.all(E[corner_z.min(axis=1) > z_cut + half_diagonal] == 10.0)
+    assert np.all(E[corner_z.max(axis=1) < z_cut - half_diagonal] == 1.0)
+    assert np.all((E >= 1.0) & (E <= 10.0))  # tets the cut runs through: their volume mean
     J_stiff, J_uniform = stiff.element_strain["J"], uniform.element_strain["J"]
     assert np.mean(J_stiff[upper] - 1) < 0.5 * np.mean(J_uniform[upper] - 1)
     assert np.mean(J_stiff[~upper] - 1) > np.mean(J_uniform[~upper] - 1)
@@ -511,7 +515,7 @@ def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(c
                                                      regional_moduli_kpa=((2, 4.0),)),
                                  fixed_mask=case.fixed_mask, stiffness_labels=labels)
     E = regional.element_youngs_modulus_kpa
-    assert set(np.unique(E)) == {1.0, 4.0}
+    assert E.min() == 1.0 and E.max() == 4.0 and 0 < np.mean((E > 1.0) & (E < 4.0)) < 0.2  # cut tets mixed
     gradient = mechanics.displacement_gradient(regional.ee_mesh, regional.displacement)
     np.testing.assert_allclose(regional.element_strain["von_mises"],
                                mechanics.neo_hookean_stress(gradient, E, 0.3)["von_mises"], rtol=1e-12)
