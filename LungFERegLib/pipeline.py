@@ -192,7 +192,7 @@ class _Stages:
 
 
 STAGES = ["masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "fine_fit", "strain",
-          "surface_error", "resampling"]
+          "stress", "surface_error", "resampling"]
 
 
 #: The fit solves one load case per pattern (about ten for the coarse step, a few hundred for the
@@ -540,6 +540,7 @@ def register(
             f"{n_inverted} elements are inverted (J <= 0) after the '{options.fine}' fit: the surface "
             "correspondence folded the mesh; use --fine pressure-field, a larger --mesh-size, or "
             "--allow-inverted to keep the result anyway")
+    stages.start("stress")  # with --material neo-hookean, also the interior re-solve
     material_info = {}
     if options.material == "neo-hookean":
         if n_inverted:

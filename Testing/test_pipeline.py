@@ -477,9 +477,12 @@ def test_neo_hookean_material_keeps_the_fitted_surface_and_relaxes_the_interior(
     relaxed state, not the linear one; an unknown material is refused."""
     case = cases("lps")
     linear = runs("lps", fine="pressure-field")
+    messages = []
     nh = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                            RegistrationOptions(mesh_size_mm=COARSE, fine="pressure-field", material="neo-hookean"),
-                           fixed_mask=case.fixed_mask)
+                           fixed_mask=case.fixed_mask, progress=lambda f, m: messages.append(m))
+    assert any(m.startswith("stress: neo-Hookean load step") for m in messages)  # timed as its own stage
+    assert "stress" in nh.timings_s and "stress" in linear.timings_s
     boundary = linear.boundary_nodes
     assert np.array_equal(nh.displacement[boundary], linear.displacement[boundary])
     change = np.linalg.norm(nh.displacement - linear.displacement, axis=1)

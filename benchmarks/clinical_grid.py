@@ -36,7 +36,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import machine_info  # noqa: E402
 
 STAGES = ("masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "fine_fit", "strain",
-          "surface_error", "resampling")
+          "stress", "surface_error", "resampling")
 
 
 def resampled_mask(source: Path, spacing_mm: float | None, target: Path) -> tuple[int, ...]:

@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 import machine_info  # noqa: E402
 
 STAGES = ("masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "fine_fit", "strain",
-          "surface_error", "resampling", "outputs")
+          "stress", "surface_error", "resampling", "outputs")
 COMMANDS: list[str] = []
 
 
