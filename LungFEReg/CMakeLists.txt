@@ -43,6 +43,7 @@ set(MODULE_LIBRARY_FILES
   slicer_adapter.py
   strain.py
   surfaces.py
+  threads.py
   vtk_imports.py
   )
 

@@ -143,13 +143,14 @@ def summary_row(case: BatchCase, out: Path, summary: dict | None, status: str, e
 
 
 def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = False, progress=None,
-                   limit_threads: bool = False) -> dict:
+                   threads: int | None = None) -> dict:
     """Run one case into ``out_dir / case.subject``; never raises for a failing case.
 
     Returns the summary row: status "ok", "input_error" (bad input: the message says what to fix)
     or "error" (an unexpected failure: exception type, message and the last traceback line).
-    limit_threads: cap BLAS/OpenMP/MKL threads at 1 (used in worker processes of a parallel batch,
-    so that N jobs do not each start one PARDISO thread per core).
+    threads: cap BLAS/OpenMP/MKL threads and LungFEReg's own pools (``threads.budget``) at this many
+    during the case; worker processes of a parallel batch get their share of the cores, so that N
+    jobs do not each start one PARDISO or assembly thread per core.
     """
     from contextlib import nullcontext
 
@@ -157,16 +158,17 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
 
     out = Path(out_dir) / case.subject
     t0 = time.perf_counter()
-    limits = nullcontext()
-    if limit_threads:
+    limits, pools = nullcontext(), nullcontext()
+    if threads is not None:
         from threadpoolctl import threadpool_limits
 
         from . import pardiso
+        from .threads import budget
 
         pardiso.available()  # load MKL first: threadpoolctl limits only the libraries already loaded
-        limits = threadpool_limits(limits=1)
+        limits, pools = threadpool_limits(limits=threads), budget(threads)
     try:
-        with limits:
+        with limits, pools:
             result = cli.run_case(case.ee, case.ei, out, options, ct=case.ct, fixed=case.fixed, ct_ei=case.ct_ei,
                                   stiffness_map=case.stiffness_map,
                                   overwrite=overwrite, progress=progress)
@@ -202,9 +204,13 @@ def run_batch(cases: list[BatchCase], out_dir: str | Path, options, jobs: int = 
         for case in cases:
             done(run_batch_case(case, out_dir, options, overwrite, progress))
     else:
+        from .threads import available_cores
+
+        workers = min(jobs, len(cases))
+        share = max(1, available_cores() // workers)
         context = multiprocessing.get_context("spawn")  # no fork of a process holding BLAS/VTK threads
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(jobs, len(cases)), mp_context=context) as pool:
-            futures = {pool.submit(run_batch_case, case, out_dir, options, overwrite, None, True): case
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = {pool.submit(run_batch_case, case, out_dir, options, overwrite, None, share): case
                        for case in cases}
             for future in concurrent.futures.as_completed(futures):
                 case = futures[future]

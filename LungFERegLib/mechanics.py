@@ -17,7 +17,6 @@ loads, build the solver once and solve one load pattern per column.
 from __future__ import annotations
 
 import logging
-import os
 import time
 from functools import partial
 from typing import Callable
@@ -33,6 +32,7 @@ from .io import InputError
 from .mesh import TetMesh, interior_faces, tet_components, tet_signed_volumes
 from .ordering import factor_with_order, order_free_dofs
 from .strain import linear_strain, tensor_components
+from .threads import thread_budget
 
 logger = logging.getLogger(__name__)
 
@@ -56,10 +56,10 @@ ASSEMBLY_CHUNK = 32_000
 #: Chunks are summed in groups of about this many tets, one group's triplets at a time: a 1 M-tet
 #: stiffness then takes 19.7 s at 1.57 GB peak, where summing all chunks at once took 25 s, 3.55 GB.
 ASSEMBLY_GROUP_TETS = 250_000
-#: Threads of scikit-fem's form kernels (its ``nthreads``: the local-matrix entries are split
-#: between threads, and numpy releases the GIL inside them). Phantom stiffness, 62 k tets, 2 cores:
-#: 0.82 -> 0.65 s warm, 1.3 -> 0.7 s on the first call.
-ASSEMBLY_THREADS = max(1, min(os.cpu_count() or 1, 4))
+#: Most threads of scikit-fem's form kernels (its ``nthreads``: the local-matrix entries are split
+#: between threads, and numpy releases the GIL inside them), within ``threads.thread_budget``.
+#: Phantom stiffness, 62 k tets, 2 cores: 0.82 -> 0.65 s warm, 1.3 -> 0.7 s on the first call.
+ASSEMBLY_THREADS = 4
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,7 +209,7 @@ def _elasticity_form():
     from skfem import BilinearForm
     from skfem.helpers import ddot, div, sym_grad
 
-    @partial(BilinearForm, nthreads=ASSEMBLY_THREADS)
+    @partial(BilinearForm, nthreads=thread_budget(ASSEMBLY_THREADS))
     def stiffness(u, v, w):
         # sigma(u) : eps(v) = lam div u div v + 2 mu eps(u) : eps(v)
         return w.lam * div(u) * div(v) + 2.0 * w.mu * ddot(sym_grad(u), sym_grad(v))
@@ -730,7 +730,7 @@ def _neo_hookean_forms():
     def residual(v, w):
         return ddot(w.mu * w.F + (w.lam * w.lnJ - w.mu) * transpose(w.Finv), grad(v))
 
-    @partial(BilinearForm, nthreads=ASSEMBLY_THREADS)
+    @partial(BilinearForm, nthreads=thread_budget(ASSEMBLY_THREADS))
     def tangent(u, v, w):
         DF, dF = grad(u), grad(v)
         dFiF, DFiF = _matmul(dF, w.Finv), _matmul(DF, w.Finv)

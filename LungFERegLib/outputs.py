@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
@@ -18,15 +17,16 @@ import numpy as np
 
 from . import mesh_io
 from .geometry import TENSOR_COMPONENTS
+from .threads import thread_budget
 from .io import OWNER_FILE, write_image
 from .mesh import TetMesh, boundary_facets
 from .pipeline import RegistrationResult
 
 log = logging.getLogger(__name__)
 
-#: Threads writing the output meshes and volumes. Each volume writer holds one volume and its
-#: SimpleITK copy (0.7 GB on an 86 M-voxel grid), hence the cap.
-VOLUME_WRITERS = max(1, min(os.cpu_count() or 1, 4))
+#: Most threads writing the output meshes and volumes (within ``threads.thread_budget``). Each
+#: volume writer holds one volume and its SimpleITK copy (0.7 GB on an 86 M-voxel grid), hence the cap.
+VOLUME_WRITERS = 4
 
 
 def tet_region_labels(mesh: TetMesh, result: RegistrationResult) -> np.ndarray:
@@ -73,7 +73,7 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     def write_volume(name: str, build: Callable[[], np.ndarray], is_vector: bool) -> None:
         write_image(folder / name, build(), geometry, is_vector=is_vector)
 
-    with ThreadPoolExecutor(max_workers=VOLUME_WRITERS, thread_name_prefix="lungfereg-writer") as pool:
+    with ThreadPoolExecutor(max_workers=thread_budget(VOLUME_WRITERS), thread_name_prefix="lungfereg-writer") as pool:
         pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
         pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
         try:

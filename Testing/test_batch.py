@@ -164,22 +164,44 @@ def test_unexpected_errors_are_reported_apart_from_input_errors(cases, tmp_path)
     assert row["nodes"] is None
 
 
-def test_parallel_workers_run_with_one_thread_in_every_library(cases, tmp_path, monkeypatch):
-    """limit_threads (the --jobs N workers): BLAS, OpenMP and MKL (PARDISO, loaded lazily) all run
-    one thread during the case, so N jobs do not oversubscribe the cores."""
+def test_parallel_workers_run_with_their_share_of_threads_in_every_library(cases, tmp_path, monkeypatch):
+    """threads (the --jobs N workers' share of the cores): BLAS, OpenMP and MKL (PARDISO, loaded
+    lazily) and LungFEReg's own pools (assembly, writers) all run that many threads during the
+    case, so N jobs do not oversubscribe the cores; the previous setting is back afterwards."""
     from threadpoolctl import threadpool_info
 
-    seen = {}
+    from LungFERegLib import threads
+
+    monkeypatch.setenv(threads.THREADS_VARIABLE, "7")
+    seen, budgets = {}, []
 
     def record_threads(*args, **kwargs):
         seen.update({info["internal_api"]: info["num_threads"] for info in threadpool_info()})
+        budgets.append(threads.thread_budget(4))
         raise InputError("stop after recording")
 
     monkeypatch.setattr(cli, "run_case", record_threads)
     case = batch.read_manifest(cases["manifest"])[0]
-    row = batch.run_batch_case(case, tmp_path, options=None, limit_threads=True)
+    row = batch.run_batch_case(case, tmp_path, options=None, threads=1)
     assert row["status"] == "input_error" and seen and set(seen.values()) == {1}, seen
     assert ("mkl" in seen) == pardiso.available(), seen
+    assert budgets == [1] and threads.thread_budget(4) == 7
+
+
+def test_thread_budget_follows_the_affinity_and_the_variable(monkeypatch):
+    from LungFERegLib import threads
+
+    monkeypatch.delenv(threads.THREADS_VARIABLE, raising=False)
+    assert threads.thread_budget(64) == threads.available_cores() and threads.thread_budget(1) == 1
+    monkeypatch.setenv(threads.THREADS_VARIABLE, "3")
+    assert threads.thread_budget(64) == 3 == threads.thread_budget(1)
+    with threads.budget(2):
+        assert threads.thread_budget(4) == 2
+    assert threads.thread_budget(4) == 3
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(threads.THREADS_VARIABLE, bad)
+        with pytest.raises(InputError, match="not a positive integer"):
+            threads.thread_budget(4)
 
 
 @pytest.mark.parametrize("text, expected", [
