@@ -83,14 +83,41 @@ def surface_smoothing_weights(positions: np.ndarray, radius_mm: float, part: np.
     return pairs.tocsr()
 
 
+#: Facets per cube (on average) from which smoothed_facet_normals sums the sources per cube.
+CUBE_FACETS = 3
+
+
 def smoothed_facet_normals(points: np.ndarray, facets: np.ndarray, radius_mm: float,
                            facet_lung: np.ndarray | None = None) -> np.ndarray:
-    """Area-weighted average of facet normals over facets (of the same lung, when facet_lung is
-    given) whose centroids lie within radius_mm, renormalised. points (n, 3) LPS mm, facets (f, 3).
-    Returns (f, 3) unit vectors."""
+    """Gaussian-weighted (``surface_smoothing_weights``) average of the area-weighted facet normals
+    of the same lung (when facet_lung is given) within radius_mm, renormalised. points (n, 3)
+    LPS mm, facets (f, 3). Returns (f, 3) unit vectors.
+
+    When the facets are much denser than the radius (at least ``CUBE_FACETS`` per cube of
+    radius_mm / 4 on average, e.g. the 4 mm floor at 1 M phantom tets: ~700 facets per disc), the
+    sources are first summed per lung over those cubes (area-weighted centroid, summed
+    area-weighted normal), ~50 per disc: 0.9 s instead of 22 s there, normals within 3.5 deg
+    (mean 0.4 deg) of the facet-by-facet sum. Other meshes (the usual radius of 3 mesh sizes)
+    get the facet-by-facet sum."""
     normals, areas = facet_normals(points, facets)
-    weights = surface_smoothing_weights(points[facets].mean(axis=1), radius_mm, facet_lung)
-    summed = weights @ (normals * areas[:, None])
+    centroids = points[facets].mean(axis=1)
+    weighted = normals * areas[:, None]
+    lung = np.zeros(len(facets), dtype=np.int64) if facet_lung is None else np.asarray(facet_lung, dtype=np.int64)
+    cube = np.floor((centroids - centroids.min(axis=0)) / (0.25 * radius_mm)).astype(np.int64)
+    _, source, counts = np.unique(np.column_stack([lung, cube]), axis=0, return_inverse=True, return_counts=True)
+    if len(facets) < CUBE_FACETS * len(counts):
+        summed = surface_smoothing_weights(centroids, radius_mm, facet_lung) @ weighted
+        return summed / np.maximum(np.linalg.norm(summed, axis=1), 1e-300)[:, None]
+    source = source.ravel()
+    cube_normal = np.stack([np.bincount(source, weighted[:, a], len(counts)) for a in range(3)], axis=1)
+    cube_area = np.bincount(source, areas, len(counts))
+    cube_centre = np.stack([np.bincount(source, areas * centroids[:, a], len(counts)) for a in range(3)],
+                           axis=1) / cube_area[:, None]
+    cube_lung = np.zeros(len(counts), dtype=np.int64)
+    cube_lung[source] = lung
+    pairs = cKDTree(centroids).sparse_distance_matrix(cKDTree(cube_centre), radius_mm, output_type="coo_matrix")
+    weight = np.exp(-2.0 * (pairs.data / radius_mm) ** 2) * (lung[pairs.row] == cube_lung[pairs.col])
+    summed = sp.csr_matrix((weight, (pairs.row, pairs.col)), shape=(len(facets), len(counts))) @ cube_normal
     return summed / np.maximum(np.linalg.norm(summed, axis=1), 1e-300)[:, None]
 
 

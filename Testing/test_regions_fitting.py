@@ -217,6 +217,33 @@ def test_phantom_regions_follow_the_anatomy():
     mechanics.check_anchored(mesh, labelled.fixed_nodes)
 
 
+def test_smoothed_normals_summed_per_cube_match_the_facet_by_facet_sum():
+    """A dense surface under a wide radius (two ellipsoid lungs, refined 4x, radius 12 mm: many
+    facets per cube) takes the per-cube path; its normals stay within 4 deg of the exact
+    facet-by-facet Gaussian average and never mix the lungs. A radius of a few facets takes the
+    exact path, bit for bit."""
+    right, left = ellipsoid_mesh(refine=4, centre=(-22.0, 0.0, 0.0)), ellipsoid_mesh(refine=4, centre=(22.0, 0.0, 0.0))
+    mesh = TetMesh(np.vstack([right.points, left.points]), np.vstack([right.tets, left.tets + right.n_nodes]))
+    facets, _ = boundary_facets(mesh.tets)
+    lung = (mesh.points[facets[:, 0], 0] > 0).astype(int)
+    normals, areas = regions.facet_normals(mesh.points, facets)
+    centroids = mesh.points[facets].mean(axis=1)
+
+    def exact(radius):
+        summed = regions.surface_smoothing_weights(centroids, radius, lung) @ (normals * areas[:, None])
+        return summed / np.linalg.norm(summed, axis=1)[:, None]
+
+    cube = np.floor((centroids - centroids.min(axis=0)) / 3.0)
+    assert len(facets) >= regions.CUBE_FACETS * len(np.unique(np.column_stack([lung, cube]), axis=0))
+    fast = regions.smoothed_facet_normals(mesh.points, facets, 12.0, lung)
+    angle = np.degrees(np.arccos(np.clip(np.sum(fast * exact(12.0), axis=1), -1.0, 1.0)))
+    assert angle.max() < 4.0 and angle.mean() < 1.0, (angle.max(), angle.mean())
+    # the lungs 44 mm apart, medial walls 4 mm apart: mixing them would tilt the medial normals
+    medial = (np.abs(normals[:, 0]) > 0.95) & (np.sign(centroids[:, 0]) != np.sign(normals[:, 0]))
+    assert np.all(np.sign(fast[medial, 0]) == np.sign(normals[medial, 0]))
+    np.testing.assert_array_equal(regions.smoothed_facet_normals(mesh.points, facets, 2.0, lung), exact(2.0))
+
+
 # --------------------------------------------------------------------------- lung shifts (--hilum translate)
 
 def test_translation_modes_are_stress_free_unit_shifts_per_lung():
