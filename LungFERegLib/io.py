@@ -14,6 +14,7 @@ import os
 import shutil
 import socket
 import tempfile
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -207,14 +208,22 @@ def _process_is_gone(pid: int) -> bool:
     return False
 
 
+#: A folder from another pid namespace (another container, e.g. this one before a restart) whose
+#: files are all older than this (s) is abandoned: its pid cannot be checked from here, and a run
+#: writes into its folder within minutes (4 min at 1 M tets).
+FOREIGN_FOLDER_STALE_S = 24 * 3600.0
+
+
 def _owner_is_gone(owner: str, written: float) -> bool:
-    """Whether the run named by an owner file's text ("HOST PID [IDENTITY]"), written at time
-    ``written`` (its mtime, seconds since the epoch), has certainly ended.
+    """Whether the run named by an owner file's text ("HOST PID [IDENTITY]"), whose folder was
+    last written at time ``written`` (the newest mtime in it, seconds since the epoch), has
+    certainly ended.
 
     With a Linux identity (``process_identity``): on this boot, when its pid is gone or now
-    belongs to a later process; from another boot, only when the file is older than this boot
+    belongs to a later process; from another boot, only when the folder is older than this boot
     (a newer one comes from another machine with this host name on a shared disk); from another
-    pid namespace (another container) never, since its pid cannot be checked from here.
+    pid namespace (another container, or this one before a restart), whose pid cannot be checked
+    from here, only when the folder is older than ``FOREIGN_FOLDER_STALE_S``.
     Without one: when the pid is gone."""
     fields = owner.split()
     if len(fields) not in (2, 3):
@@ -231,7 +240,7 @@ def _owner_is_gone(owner: str, written: float) -> bool:
         booted = boot_time()
         return booted is not None and written < booted
     if namespace != our_namespace:
-        return False
+        return time.time() - written > FOREIGN_FOLDER_STALE_S
     current = process_identity(pid)
     return _process_is_gone(pid) if current is None else current != recorded
 
@@ -241,7 +250,8 @@ def remove_abandoned_folders(out_dir: Path) -> list[Path]:
     killed (SIGKILL, out of memory, power loss) before they could clean up: only those whose
     writing process, named in their owner file, has ended on this host (``_owner_is_gone``;
     POSIX, nothing is removed on Windows). Folders of live runs, of other hosts (a shared disk),
-    of other containers (Linux) or without an owner file are left alone, and so is a
+    of other containers (Linux; unless untouched for a day) or without an owner file are left
+    alone, and so is a
     ``.NAME.old-*`` folder (complete earlier results, kept by a kill during the final renames).
     Without /proc (macOS), hosts that share a name but not a process table should not write into
     one output folder at once. Returns the folders removed."""
@@ -249,7 +259,8 @@ def remove_abandoned_folders(out_dir: Path) -> list[Path]:
     for folder in sorted(out_dir.parent.glob(f".{glob.escape(out_dir.name)}.partial-*")):
         try:
             owner = (folder / OWNER_FILE).read_text()
-            abandoned = _owner_is_gone(owner, (folder / OWNER_FILE).stat().st_mtime)
+            written = max(entry.stat().st_mtime for entry in (folder, *folder.iterdir()))
+            abandoned = _owner_is_gone(owner, written)
         except (OSError, ValueError):
             continue
         if abandoned:

@@ -393,9 +393,9 @@ def test_folders_left_by_a_killed_run_are_removed_by_the_next(phantom_dir, tmp_p
 def test_owner_identities_tell_reused_pids_reboots_and_containers_apart(tmp_path):
     """On Linux an owner file also names the writer's boot, pid namespace and start time: a
     folder whose pid now belongs to a later process, or written before this machine booted, is
-    removed; one written in another pid namespace (another container), or from another boot but
-    after this one began (another machine with this host name on a shared disk), is kept, and so
-    is a live writer's. The start time is the real one: boot time + ticks is when the process
+    removed; one written in another pid namespace (another container) is kept unless untouched for
+    over a day (a container since restarted), one from another boot but after this one began
+    (another machine with this host name on a shared disk) is kept, and so is a live writer's. The start time is the real one: boot time + ticks is when the process
     was spawned."""
     import socket
     import time
@@ -416,15 +416,23 @@ def test_owner_identities_tell_reused_pids_reboots_and_containers_apart(tmp_path
               "before-reboot": f"{host} {pid} another-boot/{namespace}/{start}",
               "other-machine": f"{host} {pid} another-boot/{namespace}/{start}",
               "other-container": f"{host} 4194000 {boot}/4026530000/{start}",
+              "restarted-container": f"{host} 4194000 {boot}/4026530000/{start}",
               "dead-old-format": f"{host} 4194000"}
     for name, owner in owners.items():
         (tmp_path / f".R.partial-{name}").mkdir()
         (tmp_path / f".R.partial-{name}" / OWNER_FILE).write_text(owner + "\n")
-    before_boot = boot_time() - 60.0
-    os.utime(tmp_path / ".R.partial-before-reboot" / OWNER_FILE, (before_boot, before_boot))
+    (tmp_path / ".R.partial-restarted-container" / "mesh_ee.vtu").write_text("half-written")
+
+    def age(name, seconds_ago):  # every entry of the folder, so its newest mtime
+        folder = tmp_path / f".R.partial-{name}"
+        for entry in (*folder.iterdir(), folder):
+            os.utime(entry, (time.time() - seconds_ago, time.time() - seconds_ago))
+
+    age("before-reboot", time.time() - boot_time() + 60.0)
+    age("restarted-container", 1.5 * 24 * 3600)  # a day and a half untouched
     removed = remove_abandoned_folders(tmp_path / "R")
     assert sorted(p.name for p in removed) == [".R.partial-before-reboot", ".R.partial-dead-old-format",
-                                               ".R.partial-reused-pid"]
+                                               ".R.partial-restarted-container", ".R.partial-reused-pid"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".R.partial-live", ".R.partial-other-container",
                                                            ".R.partial-other-machine"]
 
