@@ -17,10 +17,10 @@ import numpy as np
 
 from . import mesh_io
 from .geometry import TENSOR_COMPONENTS
-from .threads import thread_budget
 from .io import OWNER_FILE, write_image
 from .mesh import TetMesh, boundary_facets
 from .pipeline import RegistrationResult
+from .threads import thread_budget
 
 log = logging.getLogger(__name__)
 

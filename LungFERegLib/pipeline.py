@@ -304,8 +304,8 @@ def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndar
                     geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
     """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
     Returns (E, summary record {label: {"E_kPa", "tets", "volume_fraction"}}, the tets counted by
-    the label at their centroid). InputError when
-    no listed label reaches a tet (a map on another patient frame, or the wrong labels)."""
+    the label at their centroid). InputError when no listed label reaches a tet (a map on another
+    patient frame, or the wrong labels)."""
     E = options.youngs_modulus_kpa
     if labels is None:
         return E, {}
