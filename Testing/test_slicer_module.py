@@ -49,6 +49,18 @@ def _ui_widgets() -> dict[str, tuple[str, ET.Element]]:
     return {w.get("name"): (w.get("class"), w) for w in root.iter("widget")}
 
 
+def test_every_mrml_widget_receives_the_scene():
+    """Each qMRML widget (node combo boxes, segment selectors) gets the scene through the .ui's
+    mrmlSceneChanged -> setMRMLScene connection; without it the widget stays empty and disabled
+    (setup() sets the scene on the top-level widget only)."""
+    root = ET.parse(UI).getroot()
+    connected = {c.findtext("receiver") for c in root.iter("connection")
+                 if c.findtext("sender") == "LungFEReg" and c.findtext("signal") == "mrmlSceneChanged(vtkMRMLScene*)"
+                 and c.findtext("slot") == "setMRMLScene(vtkMRMLScene*)"}
+    mrml = {name for name, (cls, _) in _ui_widgets().items() if cls.startswith("qMRML") and name != "LungFEReg"}
+    assert len(mrml) >= 9 and mrml <= connected, sorted(mrml - connected)
+
+
 def test_shared_checker_passes():
     if not CHECKER.exists():
         pytest.skip(f"{CHECKER} not present (../shared is only beside the development checkout)")
