@@ -204,10 +204,10 @@ def run_batch(cases: list[BatchCase], out_dir: str | Path, options, jobs: int = 
         for case in cases:
             done(run_batch_case(case, out_dir, options, overwrite, progress))
     else:
-        from .threads import available_cores
+        from .threads import worker_share
 
         workers = min(jobs, len(cases))
-        share = max(1, available_cores() // workers)
+        share = worker_share(workers)
         context = multiprocessing.get_context("spawn")  # no fork of a process holding BLAS/VTK threads
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             futures = {pool.submit(run_batch_case, case, out_dir, options, overwrite, None, share): case

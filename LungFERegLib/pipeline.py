@@ -22,6 +22,7 @@ from .geometry import TENSOR_COMPONENTS, ImageGeometry
 from .io import InputError, holds_integers
 from .mesh import TetMesh, boundary_facets, tet_signed_volumes
 from .strain import strain_measures
+from .threads import thread_budget
 
 log = logging.getLogger(__name__)
 mechanics_check = mechanics.check_material
@@ -454,6 +455,7 @@ def register(
     after the fit unless ``options.allow_inverted``).
     """
     options = options.validated()
+    thread_budget(1)  # a bad LUNGFEREG_THREADS fails here, not after the meshing
     reference_geometry = reference_geometry or ee_geometry
     # the defaults are the grids the masks came on, not the working grids made from them below
     fixed_geometry = fixed_geometry or ee_geometry

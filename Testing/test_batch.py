@@ -182,22 +182,26 @@ def test_parallel_workers_run_with_their_share_of_threads_in_every_library(cases
 
     monkeypatch.setattr(cli, "run_case", record_threads)
     case = batch.read_manifest(cases["manifest"])[0]
-    row = batch.run_batch_case(case, tmp_path, options=None, threads=1)
-    assert row["status"] == "input_error" and seen and set(seen.values()) == {1}, seen
-    assert ("mkl" in seen) == pardiso.available(), seen
-    assert budgets == [1] and threads.thread_budget(4) == 7
+    for share in (1, 2):
+        seen.clear()
+        row = batch.run_batch_case(case, tmp_path, options=None, threads=share)
+        assert row["status"] == "input_error" and seen and set(seen.values()) == {share}, seen
+        assert ("mkl" in seen) == pardiso.available(), seen
+    assert budgets == [1, 2] and threads.thread_budget(4) == 4 and threads.thread_budget(8) == 7
 
 
 def test_thread_budget_follows_the_affinity_and_the_variable(monkeypatch):
     from LungFERegLib import threads
 
     monkeypatch.delenv(threads.THREADS_VARIABLE, raising=False)
-    assert threads.thread_budget(64) == threads.available_cores() and threads.thread_budget(1) == 1
+    assert threads.thread_budget(64) == min(64, threads.available_cores()) and threads.thread_budget(1) == 1
     monkeypatch.setenv(threads.THREADS_VARIABLE, "3")
-    assert threads.thread_budget(64) == 3 == threads.thread_budget(1)
+    assert threads.thread_budget(64) == 3 and threads.thread_budget(1) == 1  # each pool keeps its cap
     with threads.budget(2):
         assert threads.thread_budget(4) == 2
     assert threads.thread_budget(4) == 3
+    monkeypatch.setattr(threads, "available_cores", lambda: 64)
+    assert threads.worker_share(2) == 32 and threads.worker_share(100) == 1
     for bad in ("0", "two", "-1"):
         monkeypatch.setenv(threads.THREADS_VARIABLE, bad)
         with pytest.raises(InputError, match="not a positive integer"):

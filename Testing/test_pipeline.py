@@ -568,3 +568,14 @@ def test_accuracy_regression_guard(runs, cases):
     assert abs(acc["zz"]["mean_error"]) <= 0.05, acc["zz"]
     assert acc["zz"]["pearson_r"] >= 0.3, acc["zz"]
     assert acc["J"]["mean_error"] == pytest.approx(0.0, abs=0.1)
+
+
+def test_a_bad_thread_variable_is_refused_before_any_work(cases, monkeypatch):
+    case = cases("lps")
+    monkeypatch.setenv("LUNGFEREG_THREADS", "many")
+    calls = []
+    with pytest.raises(InputError, match="LUNGFEREG_THREADS='many' is not a positive integer"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=COARSE, fine="none"), fixed_mask=case.fixed_mask,
+                          progress=lambda f, m: calls.append(m))
+    assert calls == []
