@@ -258,9 +258,10 @@ class LungFERegWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def initializeParameterNode(self) -> None:
         self.setParameterNode(self.logic.getParameterNode())
         if not self._parameterNode.referenceVolume:
-            firstVolume = slicer.mrmlScene.GetFirstNodeByClass("vtkMRMLScalarVolumeNode")
-            if firstVolume:
-                self._parameterNode.referenceVolume = firstVolume
+            volumes = slicer.util.getNodesByClass("vtkMRMLScalarVolumeNode")  # label maps are scalar volumes too
+            ctVolumes = [v for v in volumes if not v.IsA("vtkMRMLLabelMapVolumeNode")]
+            if ctVolumes:
+                self._parameterNode.referenceVolume = ctVolumes[0]
 
     def setParameterNode(self, inputParameterNode: Optional[LungFERegParameterNode]) -> None:
         if self._parameterNode:
@@ -490,7 +491,8 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             hilum="translate" if p.hilumTranslate else "fixed",
             fit_hu_offset=p.fitHuOffset,
             material=p.material.value,
-            field_spacing_mm=p.fieldSpacingMm if p.fieldSpacingMm > 0 else None,
+            field_spacing_mm=slicer_adapter.field_spacing_from_gui(p.fieldSpacingMm, p.fineMethod.value,
+                                                                   p.eiVolume is not None),
             regional_moduli_kpa=regionalModuli,
         )
         return self.process(

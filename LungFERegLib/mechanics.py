@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from functools import partial
 from typing import Callable
 
@@ -104,9 +105,22 @@ def subtet_barycentres(levels: int = 2) -> np.ndarray:
     return corners.mean(axis=1)
 
 
+@dataclass(frozen=True)
+class RegionalModuli:
+    """Young's modulus per tet from a label map (``regional_moduli``).
+
+    youngs_modulus_kpa: (m,) kPa. fractions: {listed label: (m,) share of each tet's volume in
+    that label}, from the same samples. labels_found: the sorted labels the samples met, -1 for
+    samples off the map (for error messages)."""
+
+    youngs_modulus_kpa: np.ndarray
+    fractions: dict[int, np.ndarray]
+    labels_found: np.ndarray
+
+
 def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
                     moduli_kpa: dict[int, float], default_kpa: float, levels: int = 2,
-                    chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
+                    chunk: int = 1 << 15) -> RegionalModuli:
     """Young's modulus per tetrahedron from a label image (regional stiffness, e.g. emphysema).
 
     labels: integer (k, j, i) image on ``geometry`` (any grid, spacing and direction; LPS mm).
@@ -115,28 +129,38 @@ def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
     takes the mean over the 8**levels sub-tet centroids of ``subtet_barycentres``: the volume mean
     of E over the tet, which is what exact integration of its stiffness gives (a linear tet's
     strain is constant and K scales with E). So a tet cut by a region boundary, or lying in a
-    noisy voxel map, gets its volume-weighted modulus, not one voxel's. Returns (E (m,) kPa, the
-    label at each tet's centroid (m,), -1 off the grid). Raises InputError for a modulus that is
-    not positive and finite, or a negative label."""
+    noisy voxel map, gets its volume-weighted modulus, not one voxel's. Only the samples' voxels
+    are read (no copy of the image). Raises InputError for a modulus that is not positive and
+    finite, or a negative label."""
     check_material(np.array([default_kpa, *moduli_kpa.values()], dtype=float), 0.0)
     if any(int(label) < 0 for label in moduli_kpa):
         raise InputError(f"labels must be non-negative (got {sorted(moduli_kpa)}); -1 marks tets off the map")
-    voxel_E = np.full(np.shape(labels), float(default_kpa))
-    for label, modulus in moduli_kpa.items():  # one vectorised pass per listed label
-        voxel_E[labels == int(label)] = float(modulus)
-    voxel_E = voxel_E.ravel()
+    labels = np.asarray(labels)
+    if labels.shape != tuple(geometry.array_shape):
+        raise InputError(f"the label map has shape {labels.shape} but its geometry expects (k, j, i) = "
+                         f"{geometry.array_shape}")
+    listed = np.array(sorted(int(label) for label in moduli_kpa), dtype=np.int64)
+    value = np.array([float(moduli_kpa[label]) for label in listed] + [float(default_kpa)])  # last: default
+    flat_labels = labels.ravel()
     ni, nj, nk = geometry.size
     weights = subtet_barycentres(levels)
     E = np.empty(mesh.n_tets)
+    fractions = {int(label): np.empty(mesh.n_tets) for label in listed}
+    found: set[int] = set()
     for start in range(0, mesh.n_tets, chunk):  # (chunk, samples) points at a time, in index space
-        corners = geometry.lps_to_index(mesh.points[mesh.tets[start:start + chunk]].reshape(-1, 3))
+        stop = min(start + chunk, mesh.n_tets)
+        corners = geometry.lps_to_index(mesh.points[mesh.tets[start:stop]].reshape(-1, 3))
         ijk = np.rint(np.matmul(weights, corners.reshape(-1, 4, 3))).astype(np.int64)  # (t, s, 3)
         i, j, k = np.moveaxis(ijk, -1, 0)
         inside = (i >= 0) & (i < ni) & (j >= 0) & (j < nj) & (k >= 0) & (k < nk)
-        flat = np.where(inside, (k * nj + j) * ni + i, 0)
-        E[start:start + chunk] = np.where(inside, voxel_E[flat], float(default_kpa)).mean(axis=1)
-    codes = geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
-    return E, codes
+        sample = np.where(inside, flat_labels[np.where(inside, (k * nj + j) * ni + i, 0)], -1).astype(np.int64)
+        slot = np.minimum(np.searchsorted(listed, sample), len(listed) - 1) if len(listed) else np.zeros_like(sample)
+        hit = (listed[slot] == sample) if len(listed) else np.zeros(sample.shape, bool)
+        E[start:stop] = value[np.where(hit, slot, len(listed))].mean(axis=1)
+        for label in fractions:
+            fractions[label][start:stop] = np.mean(sample == label, axis=1)
+        found.update(np.unique(sample).tolist())
+    return RegionalModuli(E, fractions, np.array(sorted(found), dtype=np.int64))
 
 
 def lame_parameters(E: float | np.ndarray, nu: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -109,7 +109,7 @@ def parse_regional_moduli(text: str) -> tuple[tuple[int, float], ...]:
     ((1, 0.5), (2, 3.0)), the form of ``RegistrationOptions.regional_moduli_kpa``. "" gives ().
     Raises InputError naming the item that is not LABEL=KPA."""
     items = []
-    for item in re.split(r"[,;\s]+", text.strip()):
+    for item in re.split(r"[,;\s]+", re.sub(r"\s*=\s*", "=", text.strip())):  # "1 = 0.5" is one item
         if not item:
             continue
         label, equals, value = item.partition("=")
@@ -245,8 +245,9 @@ def _field_spacing(options: RegistrationOptions, size: float, length: float) -> 
     if options.field_spacing_mm is None:
         return max(2.5 * size, 0.12 * length)
     if options.field_spacing_mm < size:
-        raise InputError(f"--field-spacing {options.field_spacing_mm:g} mm is finer than the mesh ({size:.2f} mm): "
-                         "give at least the mesh size (the default is 2.5 mesh sizes or 12 % of the lung height)")
+        raise InputError(f"the pressure-field spacing (--field-spacing) of {options.field_spacing_mm:g} mm is finer "
+                         f"than the mesh ({size:.2f} mm): give at least the mesh size, or none for the default "
+                         "(2.5 mesh sizes or 12 % of the lung height)")
     return float(options.field_spacing_mm)
 
 
@@ -304,29 +305,29 @@ def _neo_hookean_interior(mesh: TetMesh, u: np.ndarray, facets: np.ndarray, E, n
 def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndarray | None,
                     geometry: ImageGeometry) -> tuple[float | np.ndarray, dict]:
     """Young's modulus: options.youngs_modulus_kpa, or per tet from the stiffness label map.
-    Returns (E, summary record {label: {"E_kPa", "tets", "volume_fraction"}}, the tets counted by
-    the label at their centroid). InputError when no listed label reaches a tet (a map on another
-    patient frame, or the wrong labels)."""
+    Returns (E, summary record {label: {"E_kPa", "tets": tets reaching into it,
+    "volume_fraction": its share of the lung volume}}). InputError when no listed label reaches a
+    tet (a map on another patient frame, or the wrong labels)."""
     E = options.youngs_modulus_kpa
     if labels is None:
         return E, {}
     moduli = {int(label): float(value) for label, value in options.regional_moduli_kpa}
-    element_E, codes = mechanics.regional_moduli(mesh, labels, geometry, moduli, E)
-    if not np.isin(codes, list(moduli)).any():
+    regional = mechanics.regional_moduli(mesh, labels, geometry, moduli, E)
+    if not any(fraction.any() for fraction in regional.fractions.values()):
         raise InputError(f"no tet of the EE lung lies in a voxel labelled {sorted(moduli)} of the stiffness map "
-                         f"(labels found at the tets: {np.unique(codes).tolist()}, -1 = off the map); check the "
-                         "labels and that the map is in the EE scan's frame")
+                         f"(labels found in the tets: {regional.labels_found.tolist()}, -1 = off the map); check "
+                         "the labels and that the map is in the EE scan's frame")
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
-    record = {str(label): {"E_kPa": moduli[label], "tets": int(np.sum(codes == label)),
-                           "volume_fraction": float(volumes[codes == label].sum() / volumes.sum())}
-              for label in moduli}
+    record = {str(label): {"E_kPa": moduli[label], "tets": int(np.count_nonzero(fraction)),
+                           "volume_fraction": float(volumes @ fraction / volumes.sum())}
+              for label, fraction in regional.fractions.items()}
     log.info("regional stiffness: %s", ", ".join(f"label {k}: {v['tets']} tets at {v['E_kPa']:g} kPa"
                                                     for k, v in record.items()))
     unused = [label for label, r in record.items() if r["tets"] == 0]
     if unused:
         log.warning("regional stiffness: no tet lies in label(s) %s of the stiffness map; their moduli are unused",
                     ", ".join(unused))
-    return element_E, record
+    return regional.youngs_modulus_kpa, record
 
 
 def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry,
@@ -496,6 +497,8 @@ def register(
 
     stages.start("meshing")
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_clean, ee_geometry)
+    if options.fine == "pressure-field":
+        _field_spacing(options, size, length)  # refuse a spacing finer than the mesh before meshing
     smoothing = options.smoothing_mm if options.smoothing_mm is not None else 0.5 * size
     mesh = meshing.mesh_mask(ee_clean, ee_geometry, size_mm=size, smoothing_mm=smoothing,
                              progress=stages.sub)

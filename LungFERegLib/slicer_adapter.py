@@ -431,6 +431,20 @@ def regional_moduli_from_gui(map_selected: bool, moduli_text: str) -> tuple[tupl
     return moduli
 
 
+def field_spacing_from_gui(spacing_mm: float, fine_method: str, ei_ct_selected: bool) -> float | None:
+    """The module's "Pressure-field spacing" (0 = automatic) -> ``RegistrationOptions.field_spacing_mm``.
+    Raises InputError, worded for the GUI, when a spacing is set but the fine step is not the
+    pressure field (the automatic choice is the image step when an EI CT volume is selected)."""
+    if spacing_mm <= 0:
+        return None
+    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
+    if fine not in ("pressure-field", "auto"):
+        why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
+        raise InputError(f"a pressure-field spacing is set but the fine step is '{fine}'{why}: set the fine step "
+                         "to pressure-field, or the spacing to 0")
+    return float(spacing_mm)
+
+
 # --- dependencies --------------------------------------------------------------------------------
 
 def parse_requirements(text: str) -> list[tuple[str, str]]:

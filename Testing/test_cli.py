@@ -115,7 +115,8 @@ def test_regional_stiffness_from_a_label_file(phantom_dir, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     regional = summary["options"]["regional_E_kPa"]
     assert regional["4"]["E_kPa"] == 5.0 and regional["4"]["tets"] > 0
-    assert regional["4"]["tets"] + regional["0"]["tets"] == summary["mesh"]["tets"]
+    assert regional["4"]["tets"] + regional["0"]["tets"] >= summary["mesh"]["tets"]  # tets on the cut count twice
+    assert regional["4"]["volume_fraction"] + regional["0"]["volume_fraction"] == pytest.approx(1.0, abs=1e-12)
     assert summary["inputs"]["stiffness_map"] == str(labels)
     mesh, _, cells = read_vtu(out / "mesh_ee.vtu")  # each tet's modulus: its volume mean
     corner_z = mesh.points[mesh.tets][..., 2]

@@ -267,18 +267,21 @@ def test_layered_bar_with_moduli_from_a_label_map(direction):
     axes = np.eye(3) if direction == "identity" else rotation([1, 2, 3], 25.0)
     grid = grid_around((0.5, 0.5, 2.0), 3.0, (0.03, 0.05, 0.04), axes.ravel())
     labels = np.where(grid.voxel_centres_lps()[..., 2] < 2.0, 7, 3)
-    E, codes = M.regional_moduli(mesh, labels, grid, {7: LAYERED["E_low"], 3: LAYERED["E_high"]}, default_kpa=50.0)
-    assert set(codes.tolist()) == {3, 7}
-    assert layered_bar(mesh, E)[0] < 1e-10
+    regional = M.regional_moduli(mesh, labels, grid, {7: LAYERED["E_low"], 3: LAYERED["E_high"]}, default_kpa=50.0)
+    assert regional.labels_found.tolist() == [3, 7]
+    np.testing.assert_array_equal(regional.fractions[7] + regional.fractions[3], 1.0)
+    assert layered_bar(mesh, regional.youngs_modulus_kpa)[0] < 1e-10
     small = grid_around((0.5, 0.5, 1.0), 0.6, (0.03, 0.05, 0.04), axes.ravel())  # covers part of the bar only
-    E, codes = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: 1.0}, default_kpa=50.0)
+    regional = M.regional_moduli(mesh, np.full(small.array_shape, 7), small, {7: 1.0}, default_kpa=50.0)
+    E, fraction = regional.youngs_modulus_kpa, regional.fractions[7]
     corners = small.lps_to_index(mesh.points[mesh.tets].reshape(-1, 3)).reshape(-1, 4, 3)
     size = np.asarray(small.size)
     on_map = np.all((corners > 0) & (corners < size - 1), axis=(1, 2))
     off_map = np.any(np.all(corners < -0.5, axis=1) | np.all(corners > size - 0.5, axis=1), axis=1)
     assert on_map.any() and off_map.any()
-    assert np.all(E[on_map] == 1.0) and np.all(E[off_map] == 50.0)
-    assert np.all((E >= 1.0) & (E <= 50.0)) and 0 < np.sum(codes == 7) < mesh.n_tets
+    assert np.all(E[on_map] == 1.0) and np.all(E[off_map] == 50.0) and regional.labels_found.tolist() == [-1, 7]
+    np.testing.assert_allclose(E, 50.0 - 49.0 * fraction)  # the share on the map takes 1 kPa
+    assert np.all((E >= 1.0) & (E <= 50.0)) and 0 < np.count_nonzero(fraction) < mesh.n_tets
     with pytest.raises(InputError, match="Young's modulus"):
         M.regional_moduli(mesh, labels, grid, {7: -1.0}, default_kpa=1.0)
     with pytest.raises(InputError, match="non-negative"):
@@ -299,6 +302,23 @@ def test_subtet_rule_is_exact_for_linear_and_converges_for_quadratic_functions()
     assert np.all((ratios > 3.5) & (ratios < 4.5)), ratios
 
 
+def test_a_label_that_misses_every_centroid_still_counts():
+    """A small region near one corner of the bar's tets (no centroid in it) still stiffens the
+    tets it reaches, by their share of it, and the fractions record that share."""
+    from conftest import grid_around
+
+    mesh = box_mesh((1, 1, 1), (1.0, 1.0, 1.0))
+    grid = grid_around((0.5, 0.5, 0.5), 0.7, (0.02, 0.02, 0.02), np.eye(3).ravel())
+    x = grid.voxel_centres_lps()
+    labels = np.where(np.all(x < 0.3, axis=-1), 5, 0)  # the cube [0, 0.3)^3 at corner (0, 0, 0)
+    regional = M.regional_moduli(mesh, labels, grid, {5: 9.0}, default_kpa=1.0)
+    centroids = mesh.points[mesh.tets].mean(axis=1)
+    assert not np.any(grid.nearest_voxel_values(labels, centroids) == 5)
+    fraction = regional.fractions[5]
+    assert fraction.max() > 0 and np.allclose(regional.youngs_modulus_kpa, 1.0 + 8.0 * fraction)
+    assert regional.labels_found.tolist() == [0, 5]
+
+
 def test_regional_moduli_are_volume_means_over_each_tet():
     """A noisy label map (voxels ~10x smaller than the tets, E 1 or 3 at random): each tet gets
     about the mean modulus of the voxels it covers, as a 4000-point Monte Carlo integral over the
@@ -308,7 +328,8 @@ def test_regional_moduli_are_volume_means_over_each_tet():
     mesh = box_mesh((3, 3, 3), (1.5, 1.5, 1.5))
     grid = grid_around((0.75, 0.75, 0.75), 1.5, (0.05, 0.06, 0.04), rotation([1, 1, 0], 30.0).ravel())
     labels = np.random.default_rng(4).integers(1, 3, grid.array_shape)
-    E, codes = M.regional_moduli(mesh, labels, grid, {1: 1.0, 2: 3.0}, default_kpa=100.0)
+    E = M.regional_moduli(mesh, labels, grid, {1: 1.0, 2: 3.0}, default_kpa=100.0).youngs_modulus_kpa
+    codes = grid.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1))
     # Monte Carlo reference: uniform points in each tet (Dirichlet(1, 1, 1, 1) barycentres)
     bary = np.random.default_rng(5).dirichlet(np.ones(4), 4000)
     points = np.einsum("sc,tcx->tsx", bary, mesh.points[mesh.tets]).reshape(-1, 3)

@@ -399,7 +399,9 @@ def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, ca
     z = stiff.ee_mesh.points[stiff.ee_mesh.tets].mean(axis=1)[:, 2]
     record = stiff.summary["options"]["regional_E_kPa"]["2"]
     half_diagonal = 0.5 * float(np.linalg.norm(oblique.spacing))
-    assert np.sum(z > z_cut + half_diagonal) <= record["tets"] <= np.sum(z > z_cut - half_diagonal)
+    corner_z = stiff.ee_mesh.points[stiff.ee_mesh.tets][..., 2]
+    assert np.sum(corner_z.min(axis=1) > z_cut + half_diagonal) <= record["tets"]  # the tets reaching in
+    assert record["tets"] <= np.sum(corner_z.max(axis=1) > z_cut - half_diagonal)
     assert record["E_kPa"] == 10.0 and 0.4 < record["volume_fraction"] < 0.6
     assert uniform.summary["options"]["regional_E_kPa"] == {}
     upper = z > z_cut
@@ -407,7 +409,6 @@ def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, ca
     fields, E = stiff.element_strain, stiff.element_youngs_modulus_kpa
     volume_strain = fields["xx"] + fields["yy"] + fields["zz"]
     np.testing.assert_allclose(fields["stress_mean"], E / (3 * (1 - 2 * 0.3)) * volume_strain, rtol=1e-9, atol=1e-12)
-    corner_z = stiff.ee_mesh.points[stiff.ee_mesh.tets][..., 2]
     assert np.all(E[corner_z.min(axis=1) > z_cut + half_diagonal] == 10.0)
     assert np.all(E[corner_z.max(axis=1) < z_cut - half_diagonal] == 1.0)
     assert np.all((E >= 1.0) & (E <= 10.0))  # tets the cut runs through: their volume mean
@@ -549,10 +550,12 @@ def test_neo_hookean_material_refuses_inverted_elements_and_field_spacing_is_che
     monkeypatch.setattr(pipeline, "_fine_step", real_fine_step)
     for fine, spacing, message in (("pressure-field", 0.5 * COARSE, "finer than the mesh"),
                                    ("springs", 10.0, "but the fine step is 'springs'")):
+        calls = []
         with pytest.raises(InputError, match=message):
             pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                               RegistrationOptions(mesh_size_mm=COARSE, fine=fine, field_spacing_mm=spacing),
-                              fixed_mask=case.fixed_mask)
+                              fixed_mask=case.fixed_mask, progress=lambda f, m: calls.append(m))
+        assert not any(m.startswith(("meshing:", "regions")) for m in calls), calls  # before the meshing
 
 
 # --------------------------------------------------------------------------- 10. accuracy guard

@@ -362,10 +362,21 @@ def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
     assert note.startswith("3 elements are inverted")
 
 
+def test_field_spacing_from_the_gui():
+    assert sa.field_spacing_from_gui(0.0, "image", True) is None  # 0: automatic, whatever the fine step
+    assert sa.field_spacing_from_gui(20.0, "pressure-field", True) == 20.0
+    assert sa.field_spacing_from_gui(20.0, "auto", False) == 20.0  # auto without an EI CT: the pressure field
+    with pytest.raises(io.InputError, match="fine step is 'image' \\(auto chooses it because an EI CT"):
+        sa.field_spacing_from_gui(20.0, "auto", True)
+    with pytest.raises(io.InputError, match="fine step is 'springs': set the fine step to pressure-field"):
+        sa.field_spacing_from_gui(20.0, "springs", False)
+
+
 def test_regional_moduli_from_the_gui_text():
     from LungFERegLib.pipeline import parse_regional_moduli
 
     assert parse_regional_moduli(" 1=0.5, 2=3;4=1e1  7=2 ") == ((1, 0.5), (2, 3.0), (4, 10.0), (7, 2.0))
+    assert parse_regional_moduli("1 = 0.5 2= 3") == ((1, 0.5), (2, 3.0))  # spaces around "=", as typed
     assert parse_regional_moduli("") == ()
     for bad in ("2:5", "a=1", "2=", "1=0.5 3"):
         with pytest.raises(io.InputError, match="is not LABEL=KPA"):
