@@ -84,6 +84,13 @@ def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fix
         export_format(suffix)
     use_images = options.fine == "image" or (options.fine == "auto" and ct is not None and ct_ei is not None)
     tmp = io.prepare_output_folder(out, overwrite, [ee, ei, ct, fixed, diaphragm, ct_ei, stiffness_map])
+    heartbeat = io.owner_heartbeat(tmp)
+
+    def report(fraction: float, message: str) -> None:
+        heartbeat()
+        if progress is not None:
+            progress(fraction, message)
+
     try:
         ee_mask, ee_geometry = io.read_mask(ee, ee_label)
         ei_mask, ei_geometry = io.read_mask(ei, ei_label)
@@ -101,7 +108,7 @@ def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fix
             images["ei_ct"], images["ei_ct_geometry"] = io.read_image(ct_ei)
         result = pipeline.register(ee_mask, ee_geometry, ei_mask, ei_geometry, options,
                                    fixed_mask=fixed_mask, fixed_geometry=fixed_geometry,
-                                   reference_geometry=reference, progress=progress,
+                                   reference_geometry=reference, progress=report,
                                    diaphragm_mask=diaphragm_mask, diaphragm_geometry=diaphragm_geometry, **images)
         result.summary["inputs"] = {name: str(path) if path else None for name, path in
                                     (("ee", ee), ("ei", ei), ("ct", ct), ("ct_ei", ct_ei), ("fixed", fixed),

@@ -17,7 +17,7 @@ import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import SimpleITK as sitk
@@ -209,9 +209,30 @@ def _process_is_gone(pid: int) -> bool:
 
 
 #: A folder from another pid namespace (another container, e.g. this one before a restart) whose
-#: files are all older than this (s) is abandoned: its pid cannot be checked from here, and a run
-#: writes into its folder within minutes (4 min at 1 M tets).
+#: files are all older than this (s) is abandoned: its pid cannot be checked from here, and a
+#: running ``lungfereg run`` touches its owner file every ``OWNER_HEARTBEAT_S`` (``owner_heartbeat``).
 FOREIGN_FOLDER_STALE_S = 24 * 3600.0
+OWNER_HEARTBEAT_S = 600.0
+
+
+def owner_heartbeat(folder: Path, interval_s: float | None = None) -> Callable[[], None]:
+    """A function that touches ``folder``'s owner file when ``interval_s`` (default
+    ``OWNER_HEARTBEAT_S``) has passed since the last touch (call it from a progress callback), so
+    that a long run's folder never looks abandoned to ``remove_abandoned_folders`` in another
+    container."""
+    interval_s = OWNER_HEARTBEAT_S if interval_s is None else interval_s
+    last = [time.monotonic()]
+
+    def beat() -> None:
+        now = time.monotonic()
+        if now - last[0] >= interval_s:
+            last[0] = now
+            try:
+                os.utime(folder / OWNER_FILE)
+            except OSError:  # the folder is being removed; the run will notice when it writes
+                pass
+
+    return beat
 
 
 def _owner_is_gone(owner: str, written: float) -> bool:

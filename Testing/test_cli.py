@@ -438,6 +438,35 @@ def test_owner_identities_tell_reused_pids_reboots_and_containers_apart(tmp_path
                                                            ".R.partial-other-machine"]
 
 
+def test_a_running_case_keeps_its_owner_file_fresh(phantom_dir, tmp_path, monkeypatch):
+    """run_case touches its temporary folder's owner file from the progress callback (every
+    OWNER_HEARTBEAT_S), so another container never takes a long run's folder for abandoned."""
+    import time
+
+    from LungFERegLib import io
+    from LungFERegLib.cli import run_case
+    from LungFERegLib.pipeline import RegistrationOptions
+
+    beat = io.owner_heartbeat(tmp_path, interval_s=3600.0)
+    (tmp_path / io.OWNER_FILE).write_text("x")
+    os.utime(tmp_path / io.OWNER_FILE, (1.0e9, 1.0e9))
+    beat()
+    assert (tmp_path / io.OWNER_FILE).stat().st_mtime == 1.0e9  # not due yet
+    monkeypatch.setattr(io, "OWNER_HEARTBEAT_S", 0.0)
+    out, ages = tmp_path / "R", []
+
+    def watch(fraction, message):
+        if message.startswith("coarse fit"):  # long after the folder was made
+            owner = next(tmp_path.glob(".R.partial-*")) / io.OWNER_FILE
+            ages.append(time.time() - owner.stat().st_mtime)
+            os.utime(owner, (1.0e9, 1.0e9))  # looks ancient until the next beat
+
+    run_case(phantom_dir / "ee_mask.nii.gz", phantom_dir / "ei_mask.nii.gz", out,
+             RegistrationOptions(mesh_size_mm=float(MESH_SIZE), fine="none"),
+             fixed=phantom_dir / "fixed_mask.nii.gz", progress=watch)
+    assert len(ages) > 1 and max(ages[1:]) < 60.0 and (out / "summary.json").exists()
+
+
 def test_a_failed_final_rename_puts_the_earlier_results_back(tmp_path, monkeypatch):
     """commit_output_folder moves an existing --out aside before moving the new folder in; when
     that second rename fails the earlier results go back in place, and nothing is marked for
