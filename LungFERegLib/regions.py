@@ -102,6 +102,8 @@ def smoothed_facet_normals(points: np.ndarray, facets: np.ndarray, radius_mm: fl
     normals, areas = facet_normals(points, facets)
     centroids = points[facets].mean(axis=1)
     weighted = normals * areas[:, None]
+    if len(facets) == 0:
+        return np.zeros((0, 3))
     lung = np.zeros(len(facets), dtype=np.int64) if facet_lung is None else np.asarray(facet_lung, dtype=np.int64)
     cube = np.floor((centroids - centroids.min(axis=0)) / (0.25 * radius_mm)).astype(np.int64)
     _, source, counts = np.unique(np.column_stack([lung, cube]), axis=0, return_inverse=True, return_counts=True)
@@ -111,8 +113,10 @@ def smoothed_facet_normals(points: np.ndarray, facets: np.ndarray, radius_mm: fl
     source = source.ravel()
     cube_normal = np.stack([np.bincount(source, weighted[:, a], len(counts)) for a in range(3)], axis=1)
     cube_area = np.bincount(source, areas, len(counts))
-    cube_centre = np.stack([np.bincount(source, areas * centroids[:, a], len(counts)) for a in range(3)],
-                           axis=1) / cube_area[:, None]
+    plain = cube_area <= 0  # only degenerate facets: their plain mean, not 0 / 0
+    centre_weight = np.where(plain[source], 1.0, areas)
+    cube_centre = np.stack([np.bincount(source, centre_weight * centroids[:, a], len(counts)) for a in range(3)],
+                           axis=1) / np.bincount(source, centre_weight, len(counts))[:, None]
     cube_lung = np.zeros(len(counts), dtype=np.int64)
     cube_lung[source] = lung
     pairs = cKDTree(centroids).sparse_distance_matrix(cKDTree(cube_centre), radius_mm, output_type="coo_matrix")

@@ -242,6 +242,11 @@ def test_smoothed_normals_summed_per_cube_match_the_facet_by_facet_sum():
     medial = (np.abs(normals[:, 0]) > 0.95) & (np.sign(centroids[:, 0]) != np.sign(normals[:, 0]))
     assert np.all(np.sign(fast[medial, 0]) == np.sign(normals[medial, 0]))
     np.testing.assert_array_equal(regions.smoothed_facet_normals(mesh.points, facets, 2.0, lung), exact(2.0))
+    # edge cases: no facets; a dense cube of zero-area facets (no 0 / 0 centre)
+    assert regions.smoothed_facet_normals(mesh.points, facets[:0], 12.0).shape == (0, 3)
+    far = np.vstack([mesh.points, [[500.0, 500.0, 500.0]]])  # a cube holding only zero-area facets
+    degenerate = np.vstack([facets, np.full((5, 3), mesh.n_nodes)])
+    assert np.all(np.isfinite(regions.smoothed_facet_normals(far, degenerate, 12.0, np.r_[lung, np.ones(5, int)])))
 
 
 # --------------------------------------------------------------------------- lung shifts (--hilum translate)

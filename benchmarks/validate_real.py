@@ -530,7 +530,7 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
 
 
 STAGE_NAMES = ("masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "fine_fit", "strain",
-               "surface_error", "resampling", "total")
+               "stress", "surface_error", "resampling", "total")
 
 
 def _json_ready(value):
