@@ -110,8 +110,8 @@ class RegionalModuli:
     """Young's modulus per tet from a label map (``regional_moduli``).
 
     youngs_modulus_kpa: (m,) kPa. fractions: {listed label: (m,) share of each tet's volume in
-    that label}, from the same samples. labels_found: the sorted labels the samples met, -1 for
-    samples off the map (for error messages)."""
+    that label}, from the same samples. labels_found: the sorted labels at the tets' centroids, -1
+    for centroids off the map (for error messages)."""
 
     youngs_modulus_kpa: np.ndarray
     fractions: dict[int, np.ndarray]
@@ -146,7 +146,6 @@ def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
     weights = subtet_barycentres(levels)
     E = np.empty(mesh.n_tets)
     fractions = {int(label): np.empty(mesh.n_tets) for label in listed}
-    found: set[int] = set()
     for start in range(0, mesh.n_tets, chunk):  # (chunk, samples) points at a time, in index space
         stop = min(start + chunk, mesh.n_tets)
         corners = geometry.lps_to_index(mesh.points[mesh.tets[start:stop]].reshape(-1, 3))
@@ -159,8 +158,8 @@ def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
         E[start:stop] = value[np.where(hit, slot, len(listed))].mean(axis=1)
         for label in fractions:
             fractions[label][start:stop] = np.mean(sample == label, axis=1)
-        found.update(np.unique(sample).tolist())
-    return RegionalModuli(E, fractions, np.array(sorted(found), dtype=np.int64))
+    found = np.unique(geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1)))
+    return RegionalModuli(E, fractions, found.astype(np.int64))
 
 
 def lame_parameters(E: float | np.ndarray, nu: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -315,7 +315,7 @@ def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndar
     regional = mechanics.regional_moduli(mesh, labels, geometry, moduli, E)
     if not any(fraction.any() for fraction in regional.fractions.values()):
         raise InputError(f"no tet of the EE lung lies in a voxel labelled {sorted(moduli)} of the stiffness map "
-                         f"(labels found in the tets: {regional.labels_found.tolist()}, -1 = off the map); check "
+                         f"(labels at the tets' centroids: {regional.labels_found.tolist()}, -1 = off the map); check "
                          "the labels and that the map is in the EE scan's frame")
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     record = {str(label): {"E_kPa": moduli[label], "tets": int(np.count_nonzero(fraction)),

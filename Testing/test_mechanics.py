@@ -316,7 +316,7 @@ def test_a_label_that_misses_every_centroid_still_counts():
     assert not np.any(grid.nearest_voxel_values(labels, centroids) == 5)
     fraction = regional.fractions[5]
     assert fraction.max() > 0 and np.allclose(regional.youngs_modulus_kpa, 1.0 + 8.0 * fraction)
-    assert regional.labels_found.tolist() == [0, 5]
+    assert regional.labels_found.tolist() == [0]  # at the centroids
 
 
 def test_regional_moduli_are_volume_means_over_each_tet():
