@@ -74,11 +74,16 @@ class ImageGeometry:
     def nearest_voxel_values(self, values: np.ndarray, points_lps: np.ndarray, outside: int = -1) -> np.ndarray:
         """Value of the voxel nearest each LPS point (n, 3) mm in ``values`` (k, j, i) on this grid;
         ``outside`` for points beyond the grid. Returns (n,) int (a label lookup)."""
-        ijk = np.rint(self.lps_to_index(points_lps)).astype(int)
-        inside = np.all((ijk >= 0) & (ijk < np.asarray(self.size)), axis=1)
-        out = np.full(len(ijk), outside, dtype=int)
-        i, j, k = ijk[inside].T
-        out[inside] = values[k, j, i]
+        return self.nearest_voxel_values_at_indices(values, self.lps_to_index(points_lps), outside)
+
+    def nearest_voxel_values_at_indices(self, values: np.ndarray, ijk: np.ndarray, outside: int = -1) -> np.ndarray:
+        """``nearest_voxel_values`` at continuous indices (n, 3) in (i, j, k) order, for callers
+        that map a few points to index space and interpolate many there (cheaper than mapping each)."""
+        i, j, k = np.rint(ijk).astype(np.int64).T
+        ni, nj, nk = self.size
+        inside = (i >= 0) & (i < ni) & (j >= 0) & (j < nj) & (k >= 0) & (k < nk)
+        out = np.ravel(values)[np.where(inside, (k * nj + j) * ni + i, 0)].astype(int)  # flat gather
+        out[~inside] = outside
         return out
 
     def voxel_centres_lps(self) -> np.ndarray:

@@ -139,25 +139,20 @@ def regional_moduli(mesh: TetMesh, labels: np.ndarray, geometry: ImageGeometry,
     if labels.shape != tuple(geometry.array_shape):
         raise InputError(f"the label map has shape {labels.shape} but its geometry expects (k, j, i) = "
                          f"{geometry.array_shape}")
-    listed = np.array(sorted(int(label) for label in moduli_kpa), dtype=np.int64)
-    value = np.array([float(moduli_kpa[label]) for label in listed] + [float(default_kpa)])  # last: default
-    flat_labels = labels.ravel()
-    ni, nj, nk = geometry.size
     weights = subtet_barycentres(levels)
     E = np.empty(mesh.n_tets)
-    fractions = {int(label): np.empty(mesh.n_tets) for label in listed}
+    fractions = {int(label): np.empty(mesh.n_tets) for label in moduli_kpa}
     for start in range(0, mesh.n_tets, chunk):  # (chunk, samples) points at a time, in index space
         stop = min(start + chunk, mesh.n_tets)
-        corners = geometry.lps_to_index(mesh.points[mesh.tets[start:stop]].reshape(-1, 3))
-        ijk = np.rint(np.matmul(weights, corners.reshape(-1, 4, 3))).astype(np.int64)  # (t, s, 3)
-        i, j, k = np.moveaxis(ijk, -1, 0)
-        inside = (i >= 0) & (i < ni) & (j >= 0) & (j < nj) & (k >= 0) & (k < nk)
-        sample = np.where(inside, flat_labels[np.where(inside, (k * nj + j) * ni + i, 0)], -1).astype(np.int64)
-        slot = np.minimum(np.searchsorted(listed, sample), len(listed) - 1) if len(listed) else np.zeros_like(sample)
-        hit = (listed[slot] == sample) if len(listed) else np.zeros(sample.shape, bool)
-        E[start:stop] = value[np.where(hit, slot, len(listed))].mean(axis=1)
-        for label in fractions:
-            fractions[label][start:stop] = np.mean(sample == label, axis=1)
+        corners = geometry.lps_to_index(mesh.points[mesh.tets[start:stop]].reshape(-1, 3)).reshape(-1, 4, 3)
+        ijk = np.matmul(weights, corners)  # (t, s, 3): the map to indices is affine, so map the corners only
+        sample = geometry.nearest_voxel_values_at_indices(labels, ijk.reshape(-1, 3)).reshape(len(ijk), -1)
+        sample_E = np.full(sample.shape, float(default_kpa))
+        for label, fraction in fractions.items():
+            hit = sample == label
+            sample_E[hit] = float(moduli_kpa[label])
+            fraction[start:stop] = hit.mean(axis=1)
+        E[start:stop] = sample_E.mean(axis=1)
     found = np.unique(geometry.nearest_voxel_values(labels, mesh.points[mesh.tets].mean(axis=1)))
     return RegionalModuli(E, fractions, found.astype(np.int64))
 
