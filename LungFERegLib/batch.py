@@ -3,8 +3,8 @@
 Manifest: a CSV file with a header row. Required columns ``subject``, ``ee``, ``ei``; optional
 ``ct``, ``fixed``, ``ct_ei``, ``stiffness_map`` (an empty cell means "not given"). Relative paths
 are relative to the manifest's folder. Each row runs ``cli.run_case`` into ``OUT/<subject>/``; a
-failing case is recorded in the summary and does not stop the others. ``OUT/batch_summary.csv`` and ``.json`` hold one row per
-subject (in manifest order).
+failing case is recorded in the summary and does not stop the others. ``OUT/batch_summary.csv``
+and ``.json`` hold one row per subject (in manifest order).
 
 Exit codes of ``batch_command``: 0 all cases succeeded, 1 at least one case failed, 2 the manifest
 itself is bad (missing or unreadable file, missing columns, empty required cell, bad subject name);

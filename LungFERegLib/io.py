@@ -272,8 +272,8 @@ def remove_abandoned_folders(out_dir: Path) -> list[Path]:
     writing process, named in their owner file, has ended on this host (``_owner_is_gone``;
     POSIX, nothing is removed on Windows). Folders of live runs, of other hosts (a shared disk),
     of other containers (Linux; unless untouched for a day) or without an owner file are left
-    alone, and so is a
-    ``.NAME.old-*`` folder (complete earlier results, kept by a kill during the final renames).
+    alone, and so is a ``.NAME.old-*`` folder (complete earlier results, kept by a kill during the
+    final renames).
     Without /proc (macOS), hosts that share a name but not a process table should not write into
     one output folder at once. Returns the folders removed."""
     removed = []
