@@ -384,11 +384,10 @@ def test_register_calls_overlapping_in_threads_share_one_openblas_limit(caller_l
 
 def test_a_stiffer_region_from_a_label_map_on_another_grid_strains_less(runs, cases):
     """Regional stiffness: the superior half of the lungs 10x stiffer, given as a label map on the
-    oblique grid while the masks are on the LPS grid. Its tets are the ones whose centroids lie
-    above the cut (to within a voxel), the summary records them, tets the cut runs through get a
-    modulus in between, and they expand far less than
-    the same tets with uniform stiffness while the rest expands more (the lungs still fill the
-    EI masks)."""
+    oblique grid while the masks are on the LPS grid. The summary counts the tets that reach
+    above the cut (to within a voxel), tets the cut runs through get a modulus in between, and
+    the stiff tets expand far less than the same tets with uniform stiffness while the rest
+    expands more (the lungs still fill the EI masks)."""
     case, oblique = cases("lps"), cases("oblique").geometry
     z_cut = float(np.median(case.geometry.voxel_centres_lps()[case.ee_mask][:, 2]))
     labels = np.where(oblique.voxel_centres_lps()[..., 2] > z_cut, 2, 1)
