@@ -16,7 +16,10 @@ from scipy.spatial import cKDTree
 from vtkmodules.util import numpy_support
 
 from . import vtk_imports as vtk
+from .geometry import ImageGeometry
 from .io import InputError
+from .mesh import boundary_facets
+from .meshing import mesh_mask
 from .surfaces import to_polydata
 
 
@@ -140,3 +143,30 @@ def surface_errors(
         "characteristic_length_mm": float(characteristic_length_mm),
         "per_node_mm": pred_to_true,
     }
+
+
+def mesh_hausdorff_floor(mask: np.ndarray, geometry: ImageGeometry, size_mm: float, surface_points: np.ndarray,
+                         *, characteristic_length_mm: float) -> dict:
+    """The node-set Hausdorff distance a mesh of this size can reach at best against a surface.
+
+    The mask (boolean (k, j, i) on ``geometry``; in the pipeline the EI mask) is meshed with the
+    library's mesher (``meshing.mesh_mask``, lattice spacing ``size_mm``, its default smoothing),
+    and its boundary nodes are compared with ``surface_points`` ((p, 3) LPS mm; the true EI
+    surface's vertices) by ``node_set_hausdorff``. A perfect fit on a mesh of this size still
+    misses features the lattice cannot hold (a wedge thinner than about ``size_mm``, such as the
+    tip of a costophrenic recess), so a fitted Hausdorff distance close to this floor is limited
+    by the mesh, not by the loads.
+
+    Returns the ``node_set_hausdorff`` dict (a = the mesh's boundary nodes, b = surface_points)
+    plus ``hausdorff_percent`` (100 * hausdorff_mm / characteristic_length_mm), ``mesh_size_mm``,
+    ``tets`` (the floor mesh's size) and ``boundary_points`` ((b, 3) LPS mm, the mesh's boundary
+    nodes: the node set the paper's eq. 3 compares a prediction with when the EI lung is meshed
+    too); the last is the only non-scalar entry, so popping it leaves a JSON-ready dict.
+    """
+    if not characteristic_length_mm > 0:
+        raise InputError(f"characteristic_length_mm must be > 0 mm, got {characteristic_length_mm}")
+    mesh = mesh_mask(mask, geometry, size_mm=size_mm)
+    nodes = np.unique(boundary_facets(mesh.tets)[0])
+    floor = node_set_hausdorff(mesh.points[nodes], surface_points)
+    return {**floor, "hausdorff_percent": 100.0 * floor["hausdorff_mm"] / float(characteristic_length_mm),
+            "mesh_size_mm": float(size_mm), "tets": int(mesh.n_tets), "boundary_points": mesh.points[nodes]}

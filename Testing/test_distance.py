@@ -5,11 +5,13 @@ import pytest
 import vtk
 from scipy.spatial.distance import cdist
 
-from LungFERegLib.distance import (directed_distances, lung_height_mm, node_set_hausdorff,
+from LungFERegLib.distance import (directed_distances, lung_height_mm, mesh_hausdorff_floor, node_set_hausdorff,
                                    point_to_surface_distance, surface_errors)
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
 from LungFERegLib.surfaces import from_polydata, mask_surface
+
+from conftest import grid_around, rotation
 
 
 def unit_cube_surface():
@@ -119,3 +121,33 @@ def test_bad_input_raises():
     points, triangles = unit_cube_surface()
     with pytest.raises(InputError, match="characteristic_length_mm"):
         surface_errors(points, points, triangles, characteristic_length_mm=0.0)
+
+
+def test_mesh_hausdorff_floor_shrinks_with_the_mesh_and_sees_a_fin_thinner_than_the_lattice():
+    """The floor of a smooth shape falls as the lattice refines; a thin fin that no lattice tet can
+    hold stays in the surface and sets the floor (the costophrenic-recess case of real lungs)."""
+    direction = rotation([1, 2, 3], 25.0)
+    geometry = grid_around((4.0, -3.0, 2.0), 23.0, (0.5, 0.6, 0.7), tuple(direction.ravel()))
+    body = (geometry.voxel_centres_lps() - np.array([4.0, -3.0, 2.0])) @ direction  # a rotated body frame
+    sphere = np.linalg.norm(body, axis=-1) <= 11.0
+    fin = (np.abs(body[..., 2]) <= 0.8) & (np.abs(body[..., 1]) <= 6.0) & (body[..., 0] > 0) & (body[..., 0] <= 21.0)
+    floors, points_of = {}, {}
+    for name, mask in {"sphere": sphere, "fin": sphere | fin}.items():
+        points_of[name] = mask_surface(mask, geometry, size_mm=min(geometry.spacing))[0]
+        for h in (4.0, 2.0):
+            floors[name, h] = mesh_hausdorff_floor(mask, geometry, h, points_of[name], characteristic_length_mm=22.0)
+    coarse, fine = floors["sphere", 4.0], floors["sphere", 2.0]
+    assert fine["hausdorff_mm"] < coarse["hausdorff_mm"] < 0.75 * 4.0  # about the circumradius of a facet
+    assert fine["tets"] > 4 * coarse["tets"]
+    assert coarse["hausdorff_percent"] == pytest.approx(100 * coarse["hausdorff_mm"] / 22.0)
+    assert coarse["mesh_size_mm"] == 4.0
+    nodes = coarse.pop("boundary_points")
+    assert coarse["a_to_b_max"] == pytest.approx(directed_distances(nodes, points_of["sphere"]).max())
+    assert all(isinstance(value, (int, float)) for value in coarse.values())
+    # the fin's tip (10 mm beyond the sphere) is surface that no 4 mm node comes near
+    fin_floor = floors["fin", 4.0]
+    assert fin_floor["b_to_a_max"] > 5.0
+    assert fin_floor["b_to_a_max"] > fin_floor["a_to_b_max"]
+    assert fine["hausdorff_mm"] < floors["fin", 2.0]["hausdorff_mm"] < fin_floor["hausdorff_mm"] - 3.0
+    with pytest.raises(InputError, match="characteristic_length_mm"):
+        mesh_hausdorff_floor(sphere, geometry, 4.0, points_of["sphere"], characteristic_length_mm=0.0)
