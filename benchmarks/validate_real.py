@@ -2,7 +2,8 @@
 
 For every case and fine method: ``lungfereg run`` (through ``cli.run_case``; expiration = EE,
 inspiration = EI, automatic boundary regions, no fixed mask) -> mesh size and quality, fitted
-loads, surface error, strain summary, stage timings. For the COPD cases also the landmark target
+loads, surface error, strain summary, stage timings, and the Hausdorff floor of the run's mesh size
+(``distance.mesh_hausdorff_floor``: what a perfect fit on such a mesh would still score). For the COPD cases also the landmark target
 registration error (TRE): each expiration landmark X (world LPS from ``exp_ijk`` through the exp
 mask's ``TransformContinuousIndexToPhysicalPoint``) is moved by the FE displacement sampled
 trilinearly on the EE grid, and X + u(X) is compared with its inspiration partner. The same TRE for
@@ -11,8 +12,8 @@ moving/floating = EI, so the transform maps X to X + u(X)): a SimpleITK B-spline
 when its binaries exist, NiftyReg ``reg_f3d``. Identity TRE is checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
-[--cases n25,copd1,copd2,copd3] [--fine springs,pressure-field,none] [--fine-mesh-tets 200000
---fine-mesh-cases copd1] [--no-niftyreg] [--reuse]``. Expensive results are cached in --out and
+[--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,none]
+[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--no-niftyreg] [--reuse]``. Expensive results are cached in --out and
 reused with --reuse. Writes benchmarks/results/validate_real.md and .json.
 """
 
@@ -39,7 +40,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 import machine_info  # noqa: E402
 
-from LungFERegLib import cli, masks, meshing  # noqa: E402
+from LungFERegLib import cli, distance, masks, mesh_io, meshing  # noqa: E402
 from LungFERegLib.io import InputError, geometry_of, read_image, read_mask  # noqa: E402
 from LungFERegLib.pipeline import RegistrationOptions  # noqa: E402
 from LungFERegLib.registration_fields import field_strain  # noqa: E402
@@ -296,7 +297,6 @@ def hausdorff_split(out: Path) -> dict:
     of the predicted node where it is attained, and the region's share of the worst 1 % of nodes."""
     from scipy.spatial import cKDTree
 
-    from LungFERegLib import mesh_io
     from LungFERegLib.regions import REGION_NAMES
 
     predicted, triangles, _, _ = mesh_io.read_vtp(out / "surface_error.vtp")
@@ -315,6 +315,24 @@ def hausdorff_split(out: Path) -> dict:
             "worst_1pct_forward_regions": {REGION_NAMES[int(k)]: int(c) for k, c in zip(names, counts)}}
 
 
+def hausdorff_floor(ei: Path, out: Path, size_mm: float, length_mm: float, cache: dict) -> dict:
+    """The run's Hausdorff distance next to what its mesh size allows (``distance.mesh_hausdorff_floor``:
+    the EI mask meshed with the run's lattice spacing, its boundary nodes against the run's true EI
+    surface), and the predicted nodes against that EI mesh's boundary nodes (the paper's eq. 3 when
+    the EI lung is meshed too). ``cache`` keeps the floor mesh per (EI mask, size)."""
+    key = (str(ei), round(size_mm, 6))
+    if key not in cache:
+        mask, geometry = read_mask(ei)
+        ei_points = mesh_io.read_vtp(out / "surface_ei.vtp")[0]
+        cache[key] = distance.mesh_hausdorff_floor(mask, geometry, size_mm, ei_points,
+                                                    characteristic_length_mm=length_mm)
+    floor = dict(cache[key])
+    ei_nodes = floor.pop("boundary_points")
+    predicted = mesh_io.read_vtp(out / "surface_error.vtp")[0]
+    to_mesh = distance.node_set_hausdorff(predicted, ei_nodes)
+    return {**floor, "vs_ei_mesh": {**to_mesh, "hausdorff_percent": 100.0 * to_mesh["hausdorff_mm"] / length_mm}}
+
+
 def validate_case(name: str, args, bindir: Path | None) -> dict:
     ee_rel, ei_rel, number = CASES[name]
     ee, ei = args.data / ee_rel, args.data / ei_rel
@@ -329,6 +347,7 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
                              "affine_oracle": tre_statistics(landmark_affine_fit(X, Y), Y)}
         log(f"{name}: identity TRE {identity['mean_mm']:.2f} mm (README {IDENTITY_TRE_README_MM[number]}), "
             f"{in_ee.sum()}/{len(X)} landmarks inside the EE mask")
+    floors: dict = {}
     variants = [(fine, None) for fine in args.fine]
     if args.fine_mesh_tets and name in args.fine_mesh_cases:
         variants.append((args.fine[0], args.fine_mesh_tets))
@@ -338,7 +357,10 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         try:
             entry = fe_run(ee, ei, out, fine, tets, args.reuse)
             run = fe_metrics(entry)
+            run["folder"] = str(out)
             run["hausdorff_split"] = hausdorff_split(out)
+            run["hausdorff_floor"] = hausdorff_floor(ei, out, run["mesh_size_mm"],
+                                                     run["surface_error"]["characteristic_length_mm"], floors)
             if number is not None:
                 fe_lung, _ = read_mask(out / "lung_mask.nii.gz")
                 in_fe = inside_mask(fe_lung, exp_ijk)
@@ -355,6 +377,15 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
             kind = "input error" if isinstance(exc, InputError) else type(exc).__name__
             case["runs"][label] = {"error": f"{kind}: {exc}"}
             log(f"{name} [{label}] FAILED: {kind}: {exc}\n{traceback.format_exc(limit=3)}")
+    first = next((r for r in case["runs"].values() if "hausdorff_floor" in r), None)
+    if args.floor_sizes and first is not None:
+        case["floor_by_size"] = []
+        for size in args.floor_sizes:
+            log(f"{name}: the Hausdorff floor at h = {size} mm")
+            f = hausdorff_floor(ei, Path(first["folder"]), size, first["surface_error"]["characteristic_length_mm"],
+                                floors)
+            f.pop("vs_ei_mesh")
+            case["floor_by_size"].append(f)
     if number is not None:
         baselines = {}
         try:
@@ -399,7 +430,10 @@ def targets(cases: dict) -> list[tuple[str, str, bool | None]]:
             rows.append((name, f"[{label}] zero inverted elements after the fit ({m['inverted_elements']})",
                          m["inverted_elements"] == 0))
             hd = run["surface_error"]["hausdorff_percent"]
-            rows.append((name, f"[{label}] normalised Hausdorff <= 2 % ({hd:.2f} %)", hd <= 2.0))
+            floor = run.get("hausdorff_floor", {}).get("hausdorff_percent")
+            rows.append((name, f"[{label}] normalised Hausdorff <= 2 % ({hd:.2f} %"
+                               + ("" if floor is None else f"; the floor of a mesh this size: {floor:.2f} %") + ")",
+                         hd <= 2.0))
             if "tre" in run:
                 ident = case["landmarks"]["identity"]["mean_mm"]
                 tre = run["tre"]["mean_mm"]
@@ -502,6 +536,31 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
                 share = ", ".join(f"{k} {v}" for k, v in h["worst_1pct_forward_regions"].items())
                 L.append(f"| {name} | {label} | {h['forward_mm']:.1f} | {h['forward_region']} | {h['backward_mm']:.1f} | "
                          f"{h['backward_region']} | {share} |")
+    L += ["", "What the mesh size allows (`distance.mesh_hausdorff_floor`): the EI mask meshed by the same "
+          "mesher with the run's lattice spacing h, its boundary nodes against the true EI surface: a perfect "
+          "fit on a mesh of this size still has this node-set Hausdorff distance, because the lattice cannot "
+          "hold a wedge thinner than about h (the tips of the costophrenic recesses). Last columns: the "
+          "predicted nodes against that EI mesh's boundary nodes (the paper's eq. 3 with both lungs meshed).", "",
+          "| case | fine | h (mm) | HD % | floor HD % | floor HD (mm) | floor: EI mesh -> surface / surface -> EI mesh "
+          "max (mm) | floor HD95 / mean (mm) | HD % vs EI mesh nodes | HD95 / mean vs EI mesh nodes (mm) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, case in cases.items():
+        for label, run in case["runs"].items():
+            f = run.get("hausdorff_floor")
+            if f:
+                v = f["vs_ei_mesh"]
+                L.append(f"| {name} | {label} | {f['mesh_size_mm']:.2f} | {run['surface_error']['hausdorff_percent']:.2f} | "
+                         f"{f['hausdorff_percent']:.2f} | {f['hausdorff_mm']:.1f} | {f['a_to_b_max']:.1f} / "
+                         f"{f['b_to_a_max']:.1f} | {f['hd95_mm']:.2f} / {f['mean_mm']:.2f} | {v['hausdorff_percent']:.2f} | "
+                         f"{v['hd95_mm']:.2f} / {v['mean_mm']:.2f} |")
+    sizes = [(n, f) for n, c in cases.items() for f in c.get("floor_by_size", [])]
+    if sizes:
+        L += ["", "The floor against the mesh size (`--floor-sizes`; the EI mask meshed at each h, normalised by the "
+              "EE lung height of the case's first run):", "",
+              "| case | h (mm) | tets | floor HD % | floor HD (mm) | HD95 / mean (mm) |", "|---|---|---|---|---|---|"]
+        for n, f in sizes:
+            L.append(f"| {n} | {f['mesh_size_mm']:.2f} | {f['tets']} | {f['hausdorff_percent']:.2f} | "
+                     f"{f['hausdorff_mm']:.1f} | {f['hd95_mm']:.2f} / {f['mean_mm']:.2f} |")
     L += ["", "Stage timings (s):", "", "| case | fine | " + " | ".join(STAGE_NAMES) + " |",
           "|---|---|" + "---|" * len(STAGE_NAMES)]
     for name, case in cases.items():
@@ -553,11 +612,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="working folder for the run outputs and cached baselines")
     parser.add_argument("--cases", default="n25,copd1,copd2,copd3", help="comma-separated subset of "
                         + ",".join(CASES))
-    parser.add_argument("--fine", default="springs,pressure-field,none",
-                        help="comma-separated fine methods (default springs,pressure-field,none; springs is the masks-only library default)")
+    parser.add_argument("--fine", default="pressure-field,pressure-field+shift,springs,none",
+                        help="comma-separated fine methods, '+shift' appended for --hilum translate (default "
+                             "pressure-field,pressure-field+shift,springs,none; pressure-field is the masks-only "
+                             "library default)")
     parser.add_argument("--fine-mesh-tets", type=int, default=None,
                         help="also run the first fine method with a mesh of about this many tets")
     parser.add_argument("--fine-mesh-cases", default="copd1", help="cases for --fine-mesh-tets")
+    parser.add_argument("--floor-sizes", default="",
+                        help="comma-separated mesh sizes (mm) at which to also report each case's Hausdorff floor")
     parser.add_argument("--no-niftyreg", action="store_true", help="skip the NiftyReg baseline")
     parser.add_argument("--threads", type=int, default=2, help="reg_f3d -omp threads")
     parser.add_argument("--reuse", action="store_true", help="reuse FE runs and baselines cached in --out")
@@ -567,6 +630,7 @@ def main(argv: list[str] | None = None) -> int:
     args.fine = [f.strip() for f in args.fine.split(",") if f.strip()]
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
     args.fine_mesh_cases = [c.strip() for c in args.fine_mesh_cases.split(",")]
+    args.floor_sizes = [float(v) for v in args.floor_sizes.split(",") if v.strip()]
     unknown = [c for c in names if c not in CASES]
     if unknown:
         parser.error(f"unknown case(s) {unknown}; choose from {', '.join(CASES)}")
