@@ -149,7 +149,7 @@ def mesh_hausdorff_floor(mask: np.ndarray, geometry: ImageGeometry, size_mm: flo
                          *, characteristic_length_mm: float) -> dict:
     """The node-set Hausdorff distance a mesh of this size can reach at best against a surface.
 
-    The mask (boolean (k, j, i) on ``geometry``; in the pipeline the EI mask) is meshed with the
+    The mask (boolean (k, j, i) on ``geometry``; for a run, its EI mask) is meshed with the
     library's mesher (``meshing.mesh_mask``, lattice spacing ``size_mm``, its default smoothing),
     and its boundary nodes are compared with ``surface_points`` ((p, 3) LPS mm; the true EI
     surface's vertices) by ``node_set_hausdorff``. A perfect fit on a mesh of this size still

@@ -2,19 +2,21 @@
 
 For every case and fine method: ``lungfereg run`` (through ``cli.run_case``; expiration = EE,
 inspiration = EI, automatic boundary regions, no fixed mask) -> mesh size and quality, fitted
-loads, surface error, strain summary, stage timings, and the Hausdorff floor of the run's mesh size
-(``distance.mesh_hausdorff_floor``: what a perfect fit on such a mesh would still score). For the COPD cases also the landmark target
-registration error (TRE): each expiration landmark X (world LPS from ``exp_ijk`` through the exp
-mask's ``TransformContinuousIndexToPhysicalPoint``) is moved by the FE displacement sampled
-trilinearly on the EE grid, and X + u(X) is compared with its inspiration partner. The same TRE for
-two mask-only image registrations of signed distance maps of the same masks (fixed/reference = EE,
-moving/floating = EI, so the transform maps X to X + u(X)): a SimpleITK B-spline registration and,
-when its binaries exist, NiftyReg ``reg_f3d``. Identity TRE is checked against the data README.
+loads, surface error, strain summary, stage timings, and the Hausdorff floor of the run's mesh
+size (``distance.mesh_hausdorff_floor``: what a perfect fit on such a mesh would still score). For
+the COPD cases also the landmark target registration error (TRE): each expiration landmark X
+(world LPS from ``exp_ijk`` through the exp mask's ``TransformContinuousIndexToPhysicalPoint``) is
+moved by the FE displacement sampled trilinearly on the EE grid, and X + u(X) is compared with its
+inspiration partner. The same TRE for two mask-only image registrations of signed distance maps of
+the same masks (fixed/reference = EE, moving/floating = EI, so the transform maps X to X + u(X)): a
+SimpleITK B-spline registration and, when its binaries exist, NiftyReg ``reg_f3d``. Identity TRE is
+checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
 [--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,none]
-[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--no-niftyreg] [--reuse]``. Expensive results are cached in --out and
-reused with --reuse. Writes benchmarks/results/validate_real.md and .json.
+[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--no-niftyreg] [--reuse]``.
+Expensive results are cached in --out and reused with --reuse. Writes
+benchmarks/results/validate_real.md and .json.
 """
 
 from __future__ import annotations
