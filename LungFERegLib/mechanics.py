@@ -46,8 +46,10 @@ Progress = Callable[[float, str], None] | None
 DIRECT_MAX_DOFS = 10_000
 
 #: The same switch when the factor is PARDISO's Cholesky (``pardiso.py``): on a 1 mm box
-#: (benchmarks/results/solver.md) it factors 105 k free dofs in 3.6 s, about AMG-CG's setup plus
-#: one solve (4.2 s), and 517 k in 71 s at 9.2 GB peak, where AMG-CG takes 22 s.
+#: (benchmarks/solver_benchmark.py) it factors 105 k free dofs in 3.6 s on an Intel Xeon, about
+#: AMG-CG's setup plus one solve (4.2 s), and 517 k in 71 s at 9.2 GB peak, where AMG-CG takes
+#: 22 s. MKL is 2-2.4x slower on an AMD EPYC (105 k dofs: 7.4 s against AMG-CG's 3 s), so there
+#: a single solve near this limit would be faster with AMG; the fits' many load cases are not.
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
 #: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets (144 per
@@ -439,6 +441,9 @@ class LinearSolver:
     modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs; default
     ``PARDISO_DIRECT_MAX_DOFS`` with PARDISO, ``DIRECT_MAX_DOFS`` with SuperLU).
     direct_backend: "auto" (PARDISO where available), "pardiso" or "superlu".
+    rtol, maxiter: AMG-CG stops at a relative residual of rtol (default 1e-6: on a 1 M-tet lung
+    mesh the displacement then differs from a 1e-8 solve by under 1e-7 of its maximum, with 17
+    instead of 22 iterations; benchmarks/solver_benchmark.py --amg-rtol compares tolerances).
     single_precision (SuperLU with points only; PARDISO is fast enough in float64): factor in
     float32, 1.6x faster, and refine every solve in float64 until the relative residual is below
     1e-10; worth it when a factor serves few solves (the image step), not for hundreds of load cases.
@@ -449,7 +454,7 @@ class LinearSolver:
     """
 
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
-                 points: np.ndarray | None = None, rtol: float = 1e-8, maxiter: int = 500,
+                 points: np.ndarray | None = None, rtol: float = 1e-6, maxiter: int = 500,
                  direct_max_dofs: int | None = None, progress: Progress = None,
                  single_precision: bool = False, direct_backend: str = "auto") -> None:
         A = sp.csr_matrix(A)

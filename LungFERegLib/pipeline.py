@@ -203,8 +203,9 @@ STAGES = ["masks", "meshing", "surfaces", "regions", "assembly", "coarse_fit", "
 FIT_DIRECT_MAX_DOFS = 60_000
 PRESSURE_FIELD_DIRECT_MAX_DOFS = 150_000
 #: With PARDISO's Cholesky (pardiso.py) the factor is 4-15x cheaper: it serves every fit up to
-#: 300 k dofs (about 600 k tets). On the 1 mm box (benchmarks/results/solver.md) 104 k free dofs
-#: factor in 3.6 s, 305 k in 24 s at 4.7 GB peak, 517 k in 71 s at 9.2 GB, above the 8 GB bar.
+#: 300 k dofs (about 600 k tets). On the 1 mm box (benchmarks/solver_benchmark.py, Intel Xeon)
+#: 104 k free dofs factor in 3.6 s, 305 k in 24 s at 4.7 GB peak, 517 k in 71 s at 9.2 GB, above
+#: the 8 GB bar (AMD EPYC: 7.4 / 55 / 167 s, the same memory).
 PARDISO_FIT_DIRECT_MAX_DOFS = 300_000
 
 #: The geometry stages (mask cleaning, level set, meshing, EI surface) run on voxels no finer than

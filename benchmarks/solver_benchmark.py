@@ -3,7 +3,7 @@
 Usage (from the repository root):
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/solver_benchmark.py [--sizes 50000 200000 1000000]
-        [--direct-max-tets 60000] [--pardiso-max-tets 1100000]
+        [--direct-max-tets 60000] [--pardiso-max-tets 1100000] [--amg-rtol 1e-8 1e-10]
 
 Each mesh size runs in its own subprocess so that the peak resident memory (getrusage maxrss) is
 that of one case. The mesh is a structured box (each hex split into 6 tets, interior nodes jittered
@@ -73,7 +73,7 @@ def peak_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # KiB -> GiB
 
 
-def run_case(target_tets: int, direct_max_tets: int, pardiso_max_tets: int) -> dict:
+def run_case(target_tets: int, direct_max_tets: int, pardiso_max_tets: int, amg_rtols: list[float]) -> dict:
     from LungFERegLib import mechanics as M, pardiso
 
     cells = max(2, round((target_tets / 6) ** (1 / 3)))
@@ -97,11 +97,18 @@ def run_case(target_tets: int, direct_max_tets: int, pardiso_max_tets: int) -> d
     t = time.perf_counter()
     amg = M.make_solver(K, fixed, method="amg", points=mesh.points)
     out["amg_setup_s"] = time.perf_counter() - t
+    out["amg_rtol"] = amg.rtol
     t = time.perf_counter()
     u_amg = amg.solve(load)
     out["amg_solve_s"] = time.perf_counter() - t
     out["amg_iterations"] = amg.last_iterations[0]
     out["amg_levels"] = len(amg._amg.levels)
+    tolerances = {}
+    for rtol in amg_rtols:  # the same hierarchy at other tolerances
+        amg.rtol = rtol
+        t = time.perf_counter()
+        tolerances[rtol] = (amg.solve(load), time.perf_counter() - t, amg.last_iterations[0])
+    amg.rtol = out["amg_rtol"]
     out["amg_peak_gb"] = peak_gb()
     out["max_u_mm"] = float(np.abs(u_amg).max())
     for name, backend, limit in (("direct", "superlu", direct_max_tets), ("pardiso", "pardiso", pardiso_max_tets)):
@@ -114,8 +121,13 @@ def run_case(target_tets: int, direct_max_tets: int, pardiso_max_tets: int) -> d
         u_direct = direct.solve(load)
         out[f"{name}_solve_s"] = time.perf_counter() - t
         out[f"amg_vs_{name}_rel"] = float(np.linalg.norm(u_amg - u_direct) / np.linalg.norm(u_direct))
+        out[f"tolerances_vs_{name}"] = {f"{rtol:g}": float(np.linalg.norm(v[0] - u_direct) / np.linalg.norm(u_direct))
+                                        for rtol, v in tolerances.items()}
         del direct
         out[f"{name}_peak_gb"] = peak_gb()
+    out["tolerances"] = {f"{rtol:g}": {"solve_s": v[1], "iterations": v[2],
+                                        "max_diff_rel": float(np.abs(v[0] - u_amg).max() / np.abs(u_amg).max())}
+                         for rtol, v in tolerances.items()}
     out["peak_gb"] = peak_gb()
     return out
 
@@ -148,6 +160,20 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def tolerance_table(rows: list[dict]) -> str:
+    """AMG-CG at other relative-residual tolerances, on the same hierarchy as the main table's solve."""
+    lines = ["| tets | rtol | AMG solve s | AMG iters | max abs diff / max abs u, vs the default rtol | "
+             "rel. diff AMG/PARDISO |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['tets']:,} | {r['amg_rtol']:g} (default) | {fmt(r['amg_solve_s'])} | "
+                     f"{r['amg_iterations']} | 0 | {fmt(r.get('amg_vs_pardiso_rel'), '.1e')} |")
+        for rtol, t in r.get("tolerances", {}).items():
+            versus = r.get("tolerances_vs_pardiso", {}).get(rtol)
+            lines.append(f"| {r['tets']:,} | {rtol} | {fmt(t['solve_s'])} | {t['iterations']} | "
+                         f"{t['max_diff_rel']:.1e} | {fmt(versus, '.1e')} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[50_000, 200_000, 1_000_000])
@@ -155,18 +181,22 @@ def main() -> None:
                         help="run SuperLU only up to this many tets (it is far slower above)")
     parser.add_argument("--pardiso-max-tets", type=int, default=1_100_000,
                         help="run the PARDISO Cholesky factor (where pypardiso is installed) up to this many tets")
+    parser.add_argument("--amg-rtol", type=float, nargs="*", default=[1e-8],
+                        help="also solve with AMG-CG at these relative tolerances (the library default is "
+                             "mechanics.LinearSolver's rtol)")
     parser.add_argument("--case", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.case is not None:
-        print(json.dumps(run_case(args.case, args.direct_max_tets, args.pardiso_max_tets)))
+        print(json.dumps(run_case(args.case, args.direct_max_tets, args.pardiso_max_tets, args.amg_rtol)))
         return
     env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"))
     rows = []
     for size in args.sizes:
         done = subprocess.run([sys.executable, __file__, "--case", str(size),
                                "--direct-max-tets", str(args.direct_max_tets),
-                               "--pardiso-max-tets", str(args.pardiso_max_tets)],
+                               "--pardiso-max-tets", str(args.pardiso_max_tets),
+                               "--amg-rtol", *map(str, args.amg_rtol)],
                               capture_output=True, text=True, env=env, check=True)
         rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
@@ -179,7 +209,8 @@ def main() -> None:
         "",
         f"- command: `OPENBLAS_NUM_THREADS={env['OPENBLAS_NUM_THREADS']} {Path(sys.executable).name} "
         f"benchmarks/solver_benchmark.py --sizes {' '.join(map(str, args.sizes))} "
-        f"--direct-max-tets {args.direct_max_tets} --pardiso-max-tets {args.pardiso_max_tets}`",
+        f"--direct-max-tets {args.direct_max_tets} --pardiso-max-tets {args.pardiso_max_tets} "
+        f"--amg-rtol {' '.join(f'{r:g}' for r in args.amg_rtol)}`",
         f"- machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs (shared with other jobs), Python {platform.python_version()}",
         f"- versions: numpy {np.__version__}, scipy {scipy.__version__}, scikit-fem {skfem.__version__}, "
@@ -189,13 +220,15 @@ def main() -> None:
         "E = 5 kPa, nu = 0.4; base z = 0 fixed (all components); 0.1 kPa outward traction elsewhere.",
         "- assembly: scikit-fem vector P1, intorder=1, chunks of 250 k tets. AMG: pyamg smoothed "
         "aggregation on BSR 3x3 with the 6 rigid-body modes, symmetric block Gauss-Seidel, as CG "
-        "preconditioner, rtol 1e-8. Direct: SuperLU in our nested-dissection order (ordering.py), only "
+        f"preconditioner, at the library's default relative residual (rtol {rows[0]['amg_rtol']:g}; other "
+        "tolerances in the second table). Direct: SuperLU in our nested-dissection order (ordering.py), only "
         "where feasible; MKL PARDISO Cholesky (pardiso.py, METIS order, all cores) where pypardiso is installed.",
         "- peak GB: maximum resident set size of the process running that case (all stages).",
         "",
         "",
     ]
-    text = "\n".join(header) + table(rows) + "\n"
+    text = ("\n".join(header) + table(rows) + "\n\nAMG-CG tolerance (same hierarchy, same load):\n\n"
+            + tolerance_table(rows) + "\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)
