@@ -441,7 +441,7 @@ class LinearSolver:
     modes; needs ``points``) or "auto" (direct up to ``direct_max_dofs`` free dofs; default
     ``PARDISO_DIRECT_MAX_DOFS`` with PARDISO, ``DIRECT_MAX_DOFS`` with SuperLU).
     direct_backend: "auto" (PARDISO where available), "pardiso" or "superlu".
-    rtol, maxiter: AMG-CG stops at a relative residual of rtol (default 1e-6: on a 1 M-tet lung
+    rtol, maxiter: AMG-CG stops at a relative residual of rtol (default 1e-6: on the 1 M-tet phantom
     mesh the displacement then differs from a 1e-8 solve by under 1e-7 of its maximum, with 17
     instead of 22 iterations; benchmarks/solver_benchmark.py --amg-rtol compares tolerances).
     single_precision (SuperLU with points only; PARDISO is fast enough in float64): factor in
