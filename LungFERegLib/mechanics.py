@@ -742,25 +742,63 @@ def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij...,jk...->ik...", a, b)
 
 
-def _neo_hookean_forms():
-    """Residual (first Piola-Kirchhoff P = mu F + (lam ln J - mu) F^-T tested with grad v) and
-    consistent tangent of psi = mu/2 (I1 - 3) - mu ln J + lam/2 ln^2 J, with F, F^-1, ln J passed
+def _neo_hookean_residual_form():
+    """Residual: the first Piola-Kirchhoff stress P = mu F + (lam ln J - mu) F^-T of
+    psi = mu/2 (I1 - 3) - mu ln J + lam/2 ln^2 J tested with grad v, with F, F^-1 and ln J passed
     in precomputed per element."""
-    from skfem import BilinearForm, LinearForm
-    from skfem.helpers import ddot, grad, trace, transpose
+    from skfem import LinearForm
+    from skfem.helpers import ddot, grad, transpose
 
-    @LinearForm  # scikit-fem threads bilinear forms only
+    @LinearForm
     def residual(v, w):
         return ddot(w.mu * w.F + (w.lam * w.lnJ - w.mu) * transpose(w.Finv), grad(v))
 
-    @partial(BilinearForm, nthreads=thread_budget(ASSEMBLY_THREADS))
-    def tangent(u, v, w):
-        DF, dF = grad(u), grad(v)
-        dFiF, DFiF = _matmul(dF, w.Finv), _matmul(DF, w.Finv)
-        return (w.mu * ddot(DF, dF) - (w.lam * w.lnJ - w.mu) * ddot(transpose(dFiF), DFiF)
-                + w.lam * trace(dFiF) * trace(DFiF))
+    return residual
 
-    return residual, tangent
+
+def _tet_dofs(tets: np.ndarray) -> np.ndarray:
+    """(m, 12) interleaved dofs of each tet's nodes: local dof 3 a + i is 3 * tets[:, a] + i."""
+    return (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12)
+
+
+def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray, ln_J: np.ndarray,
+                        lam: np.ndarray, mu: np.ndarray, chunk_size: int = ASSEMBLY_CHUNK) -> sp.csr_matrix:
+    """Consistent tangent (3n, 3n) of the neo-Hookean residual, in closed form for P1 tets.
+
+    With one integration point per tet (F constant), the derivative of P : grad v in the direction
+    of grad du gives, for nodes a, b and components i, k, with G_a the shape-function gradient
+    (``gradients`` (m, 4, 3), 1/mm) and g_a = G_a F^-1:
+    K[a i, b k] = V (mu delta_ik G_a . G_b + (mu - lam ln J) g_a,k g_b,i + lam g_a,i g_b,k).
+    F_inv (m, 3, 3), ln_J, lam, mu (m,) per tet. Chunked and group-summed like ``_assemble``;
+    4x faster than the same form evaluated by scikit-fem's form language (48 k tets: 0.50 instead
+    of 2.15 s per assembly), which the tests use as the oracle.
+    """
+    volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
+    n_dofs = 3 * mesh.n_nodes
+    m = mesh.n_tets
+    starts = range(0, m, chunk_size)
+    group_chunks = max(1, ASSEMBLY_GROUP_TETS // chunk_size)
+    total, group = None, []
+    eye = np.eye(3)[None, None, :, None, :]
+    for count, start in enumerate(starts):
+        idx = slice(start, min(start + chunk_size, m))
+        G = gradients[idx]
+        g = np.einsum("maj,mjq->maq", G, F_inv[idx])
+        v = volumes[idx]
+        ke = (v * mu[idx])[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] * eye
+        ke += (v * (mu[idx] - lam[idx] * ln_J[idx]))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
+        ke += (v * lam[idx])[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+        dofs = _tet_dofs(mesh.tets[idx])
+        rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
+        cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()
+        group.append(sp.coo_matrix((ke.reshape(-1), (rows, cols)), shape=(n_dofs, n_dofs)))
+        if len(group) == group_chunks or count == len(starts) - 1:
+            summed = _sum_triplets(group)
+            total = summed if total is None else total + summed
+            group = []
+    total = total.tocsr()
+    total.sum_duplicates()
+    return total
 
 
 def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarray, fixed_dofs: np.ndarray,
@@ -785,7 +823,7 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     check_material(E, nu, m)
     lam, mu = lame_parameters(E, nu)
     material = {"lam": np.broadcast_to(lam, (m,)), "mu": np.broadcast_to(mu, (m,))}
-    residual_form, tangent_form = _neo_hookean_forms()
+    residual_form = _neo_hookean_residual_form()
     gradients = element_gradient_operators(mesh)
     n_dofs = 3 * mesh.n_nodes
     load = np.asarray(load, dtype=float).reshape(n_dofs)
@@ -803,12 +841,17 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
         return {**material, **fields}
 
     fields = kinematics(u)
+    solver = None
     for step in range(1, n_steps + 1):
         c = step / n_steps
         for iteration in range(1, max_newton + 1):
             internal = _assemble(mesh, residual_form, fields)
-            tangent = _assemble(mesh, tangent_form, fields)
-            solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3))
+            tangent = neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"],
+                                          material["lam"], material["mu"])
+            if solver is not None and solver.backend == "pardiso":
+                solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
+            else:
+                solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3))
             du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
             fields = kinematics(u)

@@ -196,7 +196,7 @@ def test_chunked_assembly_in_several_groups_equals_one_chunk(monkeypatch):
     F = np.broadcast_to(np.eye(3) + 0.05 * rng.normal(size=(3, 3)), (m, 3, 3))
     fields = {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(np.linalg.inv(F), 0, -1),
               "lnJ": np.log(np.linalg.det(F))}
-    residual_form = M._neo_hookean_forms()[0]
+    residual_form = M._neo_hookean_residual_form()
     whole_vector = M._assemble(mesh, residual_form, fields, chunk_size=m)
     chunk = next(c for c in range(max(1, m // 9), m) if (-(-m // c)) % 2 == 1 and -(-m // c) >= 5)
     monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 2 * chunk)  # two chunks per group, and a remainder
@@ -406,6 +406,55 @@ def test_neo_hookean_from_an_initial_state_relaxes_only_the_free_dofs():
     np.testing.assert_allclose(relaxed, from_zero, atol=1e-7)  # the same equilibrium, found from either start
     assert np.abs(relaxed - linear).max() > 1e-4  # and not the linear one
 
+
+
+def _skfem_neo_hookean_tangent(mesh: TetMesh, fields: dict) -> sp.csr_matrix:
+    """The neo-Hookean tangent written in scikit-fem's form language: an independent oracle."""
+    from skfem import BilinearForm
+    from skfem.helpers import ddot, grad, trace, transpose
+
+    @BilinearForm
+    def tangent(u, v, w):
+        DF, dF = grad(u), grad(v)
+        dFiF, DFiF = M._matmul(dF, w.Finv), M._matmul(DF, w.Finv)
+        return (w.mu * ddot(DF, dF) - (w.lam * w.lnJ - w.mu) * ddot(transpose(dFiF), DFiF)
+                + w.lam * trace(dFiF) * trace(DFiF))
+
+    return M._assemble(mesh, tangent, fields)
+
+
+def test_closed_form_neo_hookean_tangent_matches_the_form_and_the_residual_derivative(monkeypatch):
+    """The closed-form tangent equals the same tangent assembled by scikit-fem from its weak form,
+    chunked in groups or not, and is the derivative of the residual (central differences), on an
+    oblique jittered mesh with a random deformation and per-tet moduli."""
+    mesh = transformed(box_mesh((3, 3, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    m, n = mesh.n_tets, 3 * mesh.n_nodes
+    rng = np.random.default_rng(11)
+    lam, mu = M.lame_parameters(rng.uniform(0.5, 5.0, m), 0.3)
+    gradients = M.element_gradient_operators(mesh)
+    u = 0.08 * rng.normal(size=n)
+
+    def fields_at(u):
+        F = M.displacement_gradient(mesh, u, gradients) + np.eye(3)
+        return {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(np.linalg.inv(F), 0, -1),
+                "lnJ": np.log(np.linalg.det(F))}
+
+    fields = fields_at(u)
+    assert np.all(np.isfinite(fields["lnJ"]))  # no tet inverted by the random field
+    K = M.neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"], lam, mu)
+    oracle = _skfem_neo_hookean_tangent(mesh, fields)
+    assert K.shape == (n, n) and abs(K - K.T).max() <= 1e-12 * abs(K).max()
+    assert abs(K - oracle).max() <= 1e-12 * abs(oracle).max()
+    chunk = max(1, m // 7)
+    monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 2 * chunk)
+    grouped = M.neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"], lam, mu,
+                                    chunk_size=chunk)
+    assert abs(grouped - K).max() <= 1e-12 * abs(K).max()
+    residual = M._neo_hookean_residual_form()
+    direction, h = rng.normal(size=n), 1e-6
+    difference = (M._assemble(mesh, residual, fields_at(u + h * direction))
+                  - M._assemble(mesh, residual, fields_at(u - h * direction))) / (2 * h)
+    np.testing.assert_allclose(K @ direction, difference, rtol=0, atol=1e-6 * np.abs(difference).max())
 
 
 def test_neo_hookean_ramps_the_fixed_dofs_from_the_initial_state(monkeypatch):
