@@ -738,10 +738,6 @@ def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:
 # Large deformation: compressible neo-Hookean (scikit-fem example 43)
 # --------------------------------------------------------------------------------------------
 
-def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("ij...,jk...->ik...", a, b)
-
-
 def _neo_hookean_residual_form():
     """Residual: the first Piola-Kirchhoff stress P = mu F + (lam ln J - mu) F^-T of
     psi = mu/2 (I1 - 3) - mu ln J + lam/2 ln^2 J tested with grad v, with F, F^-1 and ln J passed

@@ -413,10 +413,13 @@ def _skfem_neo_hookean_tangent(mesh: TetMesh, fields: dict) -> sp.csr_matrix:
     from skfem import BilinearForm
     from skfem.helpers import ddot, grad, trace, transpose
 
+    def matmul(a, b):  # 3x3 products over scikit-fem's trailing (element, point) axes
+        return np.einsum("ij...,jk...->ik...", a, b)
+
     @BilinearForm
     def tangent(u, v, w):
         DF, dF = grad(u), grad(v)
-        dFiF, DFiF = M._matmul(dF, w.Finv), M._matmul(DF, w.Finv)
+        dFiF, DFiF = matmul(dF, w.Finv), matmul(DF, w.Finv)
         return (w.mu * ddot(DF, dF) - (w.lam * w.lnJ - w.mu) * ddot(transpose(dFiF), DFiF)
                 + w.lam * trace(dFiF) * trace(DFiF))
 
