@@ -20,7 +20,7 @@ import logging
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 import scipy.sparse as sp
@@ -260,31 +260,40 @@ def _assemble(mesh: TetMesh, form, fields: dict[str, np.ndarray], chunk_size: in
     The chunks' matrices are summed in groups of about ``ASSEMBLY_GROUP_TETS`` tets (their triplets
     concatenated once per group), so that neither the cost nor the memory grows with the number of
     chunks."""
-    from skfem import Basis, ElementTetP1, ElementVector
+    from skfem import Basis, BilinearForm, ElementTetP1, ElementVector
 
     skmesh = _skfem_mesh(mesh)
     element = ElementVector(ElementTetP1())
     m = mesh.n_tets
     starts = range(0, m, chunk_size)
+
+    def parts():
+        for count, start in enumerate(starts):
+            idx = np.arange(start, min(start + chunk_size, m))
+            basis = Basis(skmesh, element, intorder=1, elements=idx, disable_doflocs=True)
+            yield form.assemble(basis, **{name: value[..., idx, None] for name, value in fields.items()})
+            if progress is not None:
+                progress((count + 1) / len(starts), what)
+
+    if isinstance(form, BilinearForm):
+        return _sum_in_groups(parts(), chunk_size)
+    return sum(parts())
+
+
+def _sum_in_groups(parts: Iterable[sp.spmatrix], chunk_size: int) -> sp.csr_matrix:
+    """The CSR sum of per-chunk sparse matrices (chunks of ``chunk_size`` tets), their triplets
+    concatenated once per group of about ``ASSEMBLY_GROUP_TETS`` tets."""
     group_chunks = max(1, ASSEMBLY_GROUP_TETS // chunk_size)
     total, group = None, []
-    for count, start in enumerate(starts):
-        idx = np.arange(start, min(start + chunk_size, m))
-        basis = Basis(skmesh, element, intorder=1, elements=idx, disable_doflocs=True)
-        part = form.assemble(basis, **{name: value[..., idx, None] for name, value in fields.items()})
-        if not sp.issparse(part):
-            total = part if total is None else total + part
-        else:
-            group.append(part.tocoo())
-            if len(group) == group_chunks or count == len(starts) - 1:
-                summed = _sum_triplets(group)
-                total = summed if total is None else total + summed
-                group = []
-        if progress is not None:
-            progress((count + 1) / len(starts), what)
-    if sp.issparse(total):
-        total = total.tocsr()
-        total.sum_duplicates()
+    for part in parts:
+        group.append(part.tocoo())
+        if len(group) == group_chunks:
+            total = _sum_triplets(group) if total is None else total + _sum_triplets(group)
+            group = []
+    if group:
+        total = _sum_triplets(group) if total is None else total + _sum_triplets(group)
+    total = total.tocsr()
+    total.sum_duplicates()
     return total
 
 
@@ -771,30 +780,23 @@ def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray,
     """
     volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
     n_dofs = 3 * mesh.n_nodes
-    m = mesh.n_tets
-    starts = range(0, m, chunk_size)
-    group_chunks = max(1, ASSEMBLY_GROUP_TETS // chunk_size)
-    total, group = None, []
     eye = np.eye(3)[None, None, :, None, :]
-    for count, start in enumerate(starts):
-        idx = slice(start, min(start + chunk_size, m))
-        G = gradients[idx]
-        g = np.einsum("maj,mjq->maq", G, F_inv[idx])
-        v = volumes[idx]
-        ke = (v * mu[idx])[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] * eye
-        ke += (v * (mu[idx] - lam[idx] * ln_J[idx]))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
-        ke += (v * lam[idx])[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
-        dofs = _tet_dofs(mesh.tets[idx])
-        rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
-        cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()
-        group.append(sp.coo_matrix((ke.reshape(-1), (rows, cols)), shape=(n_dofs, n_dofs)))
-        if len(group) == group_chunks or count == len(starts) - 1:
-            summed = _sum_triplets(group)
-            total = summed if total is None else total + summed
-            group = []
-    total = total.tocsr()
-    total.sum_duplicates()
-    return total
+
+    def parts():
+        for start in range(0, mesh.n_tets, chunk_size):
+            idx = slice(start, start + chunk_size)
+            G = gradients[idx]
+            g = np.einsum("maj,mjq->maq", G, F_inv[idx])
+            v = volumes[idx]
+            ke = (v * mu[idx])[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] * eye
+            ke += (v * (mu[idx] - lam[idx] * ln_J[idx]))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
+            ke += (v * lam[idx])[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+            dofs = _tet_dofs(mesh.tets[idx])
+            rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
+            cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()
+            yield sp.coo_matrix((ke.reshape(-1), (rows, cols)), shape=(n_dofs, n_dofs))
+
+    return _sum_in_groups(parts(), chunk_size)
 
 
 def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarray, fixed_dofs: np.ndarray,
