@@ -74,13 +74,20 @@ def surface_smoothing_weights(positions: np.ndarray, radius_mm: float, part: np.
     """Gaussian weights exp(-2 (d / r)^2) between points (f, 3) LPS mm closer than r, 1 on the
     diagonal; with ``part`` (f,) labels (the lung of each point) points of different parts get no
     weight, so the two lungs never mix across the mediastinal gap. Returns (f, f) CSR."""
-    tree = cKDTree(positions)
-    pairs = tree.sparse_distance_matrix(tree, radius_mm, output_type="coo_matrix")
-    pairs.data = np.exp(-2.0 * (pairs.data / radius_mm) ** 2)
-    if part is not None:
-        pairs.data[part[pairs.row] != part[pairs.col]] = 0.0
+    pairs = _gaussian_pair_weights(positions, positions, radius_mm, part, part)
     pairs.setdiag(1.0)
     return pairs.tocsr()
+
+
+def _gaussian_pair_weights(targets: np.ndarray, sources: np.ndarray, radius_mm: float,
+                           target_part: np.ndarray | None, source_part: np.ndarray | None) -> sp.coo_matrix:
+    """(t, s) COO weights exp(-2 (d / r)^2) between targets (t, 3) and sources (s, 3) closer than
+    r (pairs at distance 0 included), 0 between different parts when the parts are given."""
+    pairs = cKDTree(targets).sparse_distance_matrix(cKDTree(sources), radius_mm, output_type="coo_matrix")
+    pairs.data = np.exp(-2.0 * (pairs.data / radius_mm) ** 2)
+    if target_part is not None:
+        pairs.data[target_part[pairs.row] != source_part[pairs.col]] = 0.0
+    return pairs
 
 
 #: Facets per cube (on average) from which smoothed_facet_normals sums the sources per cube.
@@ -119,9 +126,7 @@ def smoothed_facet_normals(points: np.ndarray, facets: np.ndarray, radius_mm: fl
                            axis=1) / np.bincount(source, centre_weight, len(counts))[:, None]
     cube_lung = np.zeros(len(counts), dtype=np.int64)
     cube_lung[source] = lung
-    pairs = cKDTree(centroids).sparse_distance_matrix(cKDTree(cube_centre), radius_mm, output_type="coo_matrix")
-    weight = np.exp(-2.0 * (pairs.data / radius_mm) ** 2) * (lung[pairs.row] == cube_lung[pairs.col])
-    summed = sp.csr_matrix((weight, (pairs.row, pairs.col)), shape=(len(facets), len(counts))) @ cube_normal
+    summed = _gaussian_pair_weights(centroids, cube_centre, radius_mm, lung, cube_lung).tocsr() @ cube_normal
     return summed / np.maximum(np.linalg.norm(summed, axis=1), 1e-300)[:, None]
 
 
