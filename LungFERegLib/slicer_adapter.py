@@ -251,14 +251,18 @@ def display_window_level(values: np.ndarray, mask: np.ndarray | None = None, cen
                          percentile: float = 99.0) -> tuple[float, float]:
     """Symmetric (window, level) about ``centre`` for a diverging colour map: the window spans
     +-the ``percentile`` of |value - centre| inside ``mask`` (whole array when None)."""
-    v = np.asarray(values, dtype=float)
+    return 2.0 * _masked_percentile(np.asarray(values, dtype=float) - centre, mask, percentile), float(centre)
+
+
+def _masked_percentile(values: np.ndarray, mask: np.ndarray | None, percentile: float) -> float:
+    """The ``percentile`` of the finite |values| inside ``mask`` (all when None); 1e-3 when that
+    is not positive (an empty or constant volume still gets a usable window)."""
+    v = np.abs(np.asarray(values, dtype=float))
     if mask is not None:
         v = v[np.asarray(mask, dtype=bool)]
     v = v[np.isfinite(v)]
-    half = float(np.percentile(np.abs(v - centre), percentile)) if v.size else 0.0
-    if not half > 0:
-        half = 1e-3
-    return 2.0 * half, float(centre)
+    top = float(np.percentile(v, percentile)) if v.size else 0.0
+    return top if top > 0 else 1e-3
 
 
 def strain_display_centre(name: str) -> float:
@@ -279,11 +283,7 @@ def volume_display(name: str, values: np.ndarray, mask: np.ndarray | None = None
     sequential one from 0 to the ``percentile`` of their values inside ``mask``."""
     if name not in NONNEGATIVE_OUTPUTS:
         return (True, *display_window_level(values, mask, strain_display_centre(name), percentile))
-    v = np.asarray(values, dtype=float)
-    v = v[np.asarray(mask, dtype=bool)] if mask is not None else v
-    v = v[np.isfinite(v)]
-    top = float(np.percentile(v, percentile)) if v.size else 0.0
-    top = top if top > 0 else 1e-3
+    top = _masked_percentile(values, mask, percentile)  # von Mises >= 0, so |values| = values
     return False, top, 0.5 * top
 
 
