@@ -407,7 +407,6 @@ def test_neo_hookean_from_an_initial_state_relaxes_only_the_free_dofs():
     assert np.abs(relaxed - linear).max() > 1e-4  # and not the linear one
 
 
-
 def _skfem_neo_hookean_tangent(mesh: TetMesh, fields: dict) -> sp.csr_matrix:
     """The neo-Hookean tangent written in scikit-fem's form language: an independent oracle."""
     from skfem import BilinearForm
