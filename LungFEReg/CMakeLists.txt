@@ -24,6 +24,7 @@ set(MODULE_LIBRARY_FILES
   distance.py
   fitting.py
   geometry.py
+  gmsh_meshing.py
   image_fit.py
   io.py
   masks.py

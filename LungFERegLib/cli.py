@@ -64,7 +64,8 @@ def _options_from(args: argparse.Namespace):
                                allow_inverted=args.allow_inverted, hilum=args.hilum,
                                fit_hu_offset=args.fit_hu_offset,
                                regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
-                               field_spacing_mm=args.field_spacing, material=args.material).validated()
+                               field_spacing_mm=args.field_spacing, material=args.material,
+                               mesher=args.mesher, surface_mesh_size_mm=args.surface_mesh_size).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -193,10 +194,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
+    from .meshing import MESHERS
     from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS
 
     p.add_argument("--mesh-size", type=float, default=None, metavar="MM",
                    help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets)")
+    p.add_argument("--mesher", choices=MESHERS, default="stuffing",
+                   help="stuffing (default): isosurface stuffing on a uniform lattice of --mesh-size; gmsh: a "
+                        "graded mesh, --surface-mesh-size at the boundary growing to --mesh-size inside, which "
+                        "holds thin parts of the lung (needs the optional gmsh package, GPL: pip install gmsh)")
+    p.add_argument("--surface-mesh-size", type=float, default=None, metavar="MM",
+                   help="with --mesher gmsh: boundary triangle size in mm (default: a third of --mesh-size)")
     p.add_argument("--E", type=float, default=1.0, metavar="KPA",
                    help="Young's modulus in kPa (default 1.0; fitted loads scale with it, displacements do not)")
     p.add_argument("--nu", type=float, default=0.3, metavar="NU",

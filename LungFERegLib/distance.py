@@ -146,7 +146,8 @@ def surface_errors(
 
 
 def mesh_hausdorff_floor(mask: np.ndarray, geometry: ImageGeometry, size_mm: float, surface_points: np.ndarray,
-                         *, characteristic_length_mm: float) -> dict:
+                         *, characteristic_length_mm: float, mesher: str = "stuffing",
+                         surface_size_mm: float | None = None) -> dict:
     """The node-set Hausdorff distance a mesh of this size can reach at best against a surface.
 
     The mask (boolean (k, j, i) on ``geometry``; for a run, its EI mask) is meshed with the
@@ -165,8 +166,9 @@ def mesh_hausdorff_floor(mask: np.ndarray, geometry: ImageGeometry, size_mm: flo
     """
     if not characteristic_length_mm > 0:
         raise InputError(f"characteristic_length_mm must be > 0 mm, got {characteristic_length_mm}")
-    mesh = mesh_mask(mask, geometry, size_mm=size_mm)
+    mesh = mesh_mask(mask, geometry, size_mm=size_mm, mesher=mesher, surface_size_mm=surface_size_mm)
     nodes = np.unique(boundary_facets(mesh.tets)[0])
     floor = node_set_hausdorff(mesh.points[nodes], surface_points)
     return {**floor, "hausdorff_percent": 100.0 * floor["hausdorff_mm"] / float(characteristic_length_mm),
-            "mesh_size_mm": float(size_mm), "tets": int(mesh.n_tets), "boundary_points": mesh.points[nodes]}
+            "mesh_size_mm": float(size_mm), "mesher": mesher, "surface_size_mm": surface_size_mm,
+            "tets": int(mesh.n_tets), "boundary_points": mesh.points[nodes]}

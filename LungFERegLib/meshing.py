@@ -60,6 +60,11 @@ _LONG_EDGES = (frozenset((0, 1)), frozenset((2, 3)))
 
 MAX_LATTICE_VERTICES = 60_000_000
 
+#: mesh_mask's backends: "stuffing" (this module, the default) and "gmsh" (graded, optional).
+MESHERS = ("stuffing", "gmsh")
+#: The graded mesher's default boundary size, as a fraction of the interior size h.
+GRADED_SURFACE_FRACTION = 1.0 / 3.0
+
 
 # ---------------------------------------------------------------------------------------------
 # Sampling phi
@@ -505,24 +510,39 @@ def default_mesh_size(mask: np.ndarray, geometry: ImageGeometry, target_tets: in
 
 
 def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None = None,
-              smoothing_mm: float | None = None, progress: ProgressCallback | None = None) -> TetMesh:
+              smoothing_mm: float | None = None, progress: ProgressCallback | None = None,
+              mesher: str = "stuffing", surface_size_mm: float | None = None) -> TetMesh:
     """Tet mesh of a lung mask: clean (components, holes) -> smoothed level set -> stuffing.
 
     Each connected component of the cleaned mask (each lung, when they do not touch) is meshed on
     its own level set and the meshes are concatenated, so a lattice coarser than the gap between
     the lungs never bridges them.
     mask: boolean (k, j, i) on ``geometry``. size_mm: lattice spacing h (default
-    ``default_mesh_size``). smoothing_mm: Gaussian sigma of the level set (default h / 2).
+    ``default_mesh_size``). smoothing_mm: Gaussian sigma of the level set (default h / 2; with
+    gmsh, of the mask before its surface is contoured, default the surface size).
+    mesher: one of ``MESHERS``: "stuffing" (uniform lattice, this module) or "gmsh" (graded:
+    boundary triangles of ``surface_size_mm``, default h / 3, growing to h inside;
+    ``gmsh_meshing``, needs the optional gmsh package).
     Returns a TetMesh in LPS mm.
     """
+    if mesher not in MESHERS:
+        raise InputError(f"unknown mesher {mesher!r}; choose {' or '.join(MESHERS)}")
+    if surface_size_mm is not None and mesher != "gmsh":
+        raise InputError("a surface mesh size needs the graded mesher: add mesher 'gmsh' (--mesher gmsh) or drop it")
     report = progress or (lambda fraction, message: None)
     report(0.0, "cleaning the mask")
     clean, _ = masks.clean_lung_mask(mask, geometry)
     h = default_mesh_size(clean, geometry) if size_mm is None else float(size_mm)
     if not np.isfinite(h) or h <= 0:
         raise InputError(f"mesh size must be a positive length in mm (got {size_mm})")
-    sigma = 0.5 * h if smoothing_mm is None else float(smoothing_mm)
     labels, n_parts = ndimage.label(clean, structure=masks.CONNECTIVITY_26)
+    if mesher == "gmsh":
+        from .gmsh_meshing import graded_mesh
+
+        surface = GRADED_SURFACE_FRACTION * h if surface_size_mm is None else float(surface_size_mm)
+        return graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
+                           smoothing_mm=smoothing_mm, progress=progress)
+    sigma = 0.5 * h if smoothing_mm is None else float(smoothing_mm)
     points, tets, offset = [], [], 0
     for part in range(1, n_parts + 1):
         start = (part - 1) / n_parts

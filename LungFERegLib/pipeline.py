@@ -62,7 +62,7 @@ class RegistrationOptions:
     solver: str = "auto"  # "auto", "direct" or "amg"
     green_lagrange: bool = True  # also output Green-Lagrange strain
     load_basis: str = "regional"  # coarse patterns: "regional" or the paper's two ("paper")
-    smoothing_mm: float | None = None  # level-set smoothing of the masks; None: half the mesh size
+    smoothing_mm: float | None = None  # level-set smoothing of the masks; None: half the mesh size (gmsh: the surface size)
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
     hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
     fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
@@ -73,6 +73,10 @@ class RegistrationOptions:
     # Finer fits the surface closer (more load patterns, slower) but lets the loads vary faster.
     field_spacing_mm: float | None = None
     material: str = "linear"  # one of MATERIALS: the interior and the stress reported
+    # one of meshing.MESHERS: "stuffing" (uniform BCC lattice of mesh_size_mm) or "gmsh" (graded:
+    # boundary triangles of surface_mesh_size_mm, None: a third of mesh_size_mm; optional package)
+    mesher: str = "stuffing"
+    surface_mesh_size_mm: float | None = None
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -90,6 +94,14 @@ class RegistrationOptions:
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
             raise InputError(f"mesh size must be positive (got {self.mesh_size_mm} mm)")
+        if self.mesher not in meshing.MESHERS:
+            raise InputError(f"unknown mesher {self.mesher!r}; choose {' or '.join(meshing.MESHERS)}")
+        if self.surface_mesh_size_mm is not None:
+            if self.mesher != "gmsh":
+                raise InputError("--surface-mesh-size sets the graded mesher's boundary size; add --mesher gmsh "
+                                 "or drop it")
+            if not (np.isfinite(self.surface_mesh_size_mm) and self.surface_mesh_size_mm > 0):
+                raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
             raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
@@ -331,17 +343,28 @@ def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndar
     return regional.youngs_modulus_kpa, record
 
 
+def _surface_mesh_size(options: RegistrationOptions, size_mm: float) -> float | None:
+    """The graded mesher's boundary size (mm) for interior size ``size_mm``; None with stuffing."""
+    if options.mesher != "gmsh":
+        return None
+    if options.surface_mesh_size_mm is not None:
+        return float(options.surface_mesh_size_mm)
+    return meshing.GRADED_SURFACE_FRACTION * float(size_mm)
+
+
 def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry,
-                   mesh_size_mm: float | None):
+                   options: RegistrationOptions):
     """The EE and EI masks on the grids the geometry stages work on: each as given, or, when its
     voxels are much finer than the mesh needs (a clinical CT grid: 0.7 mm voxels for 9 mm tets),
     coarsened by integer blocks to at most ``WORKING_SPACING_FRACTION`` of the mesh size. Cleaning,
     level set, meshing and the EI surface then cost what they cost on a 2 mm grid; the outputs
     still use the reference grid. Grids that are fine enough (the phantom, the COPD masks) are
-    used unchanged. Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
+    used unchanged. With the graded mesher its boundary size stands for the mesh size.
+    Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
     ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
     ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
-    size = mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
+    size = options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
+    size = _surface_mesh_size(options, size) or size
     out = []
     for name, mask, geometry in (("EE", ee_mask, ee_geometry), ("EI", ei_mask, ei_geometry)):
         factors = masks.block_factors(geometry, WORKING_SPACING_FRACTION * size)
@@ -484,8 +507,7 @@ def register(
     E, nu = options.youngs_modulus_kpa, options.poisson_ratio
 
     stages.start("masks")
-    ee_mask, ee_geometry, ei_mask, ei_geometry = _working_masks(ee_mask, ee_geometry, ei_mask, ei_geometry,
-                                                                options.mesh_size_mm)
+    ee_mask, ee_geometry, ei_mask, ei_geometry = _working_masks(ee_mask, ee_geometry, ei_mask, ei_geometry, options)
     ee_clean, ee_parts = masks.clean_lung_mask(ee_mask, ee_geometry)
     ei_clean, ei_parts = masks.clean_lung_mask(ei_mask, ei_geometry)
     if ee_parts != ei_parts:
@@ -500,9 +522,10 @@ def register(
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_clean, ee_geometry)
     if options.fine == "pressure-field":
         _field_spacing(options, size, length)  # refuse a spacing finer than the mesh before meshing
-    smoothing = options.smoothing_mm if options.smoothing_mm is not None else 0.5 * size
+    surface_size = _surface_mesh_size(options, size)
+    smoothing = options.smoothing_mm if options.smoothing_mm is not None else (surface_size or 0.5 * size)
     mesh = meshing.mesh_mask(ee_clean, ee_geometry, size_mm=size, smoothing_mm=smoothing,
-                             progress=stages.sub)
+                             progress=stages.sub, mesher=options.mesher, surface_size_mm=surface_size)
     quality = meshing.mesh_quality(mesh)
 
     stages.start("surfaces")
@@ -594,7 +617,8 @@ def register(
                     "load_basis": options.load_basis, "solver": solver.method, "solver_backend": solver.backend,
                     "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
                     "regional_E_kPa": regional, "material": options.material, "material_info": material_info,
-                    "field_spacing_mm": options.field_spacing_mm},
+                    "field_spacing_mm": options.field_spacing_mm, "mesher": options.mesher,
+                    "surface_mesh_size_mm": surface_size},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

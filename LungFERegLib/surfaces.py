@@ -190,13 +190,53 @@ def mask_surface(
     pad = int(np.ceil(3.0 * sigma_mm / spacing_ijk.min())) + 2
     image = _smoothed_indicator(cropped, spacing_ijk[::-1], sigma_mm, pad)
 
+    return _contour(image, 0.5, 0.0, lo_kji[::-1] - pad, geometry, size_mm, smoothing_iterations, pass_band,
+                    report, "mask is too thin for a surface at this size: the smoothed mask never reaches 0.5; "
+                    "use a smaller size_mm or a finer segmentation")
+
+
+def level_set_surface(phi: np.ndarray, geometry: ImageGeometry, size_mm: float, smoothing_iterations: int = 20,
+                      pass_band: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Watertight, outward-wound triangle surface {phi = 0} of a level set, triangles ~``size_mm``.
+
+    phi: (k, j, i) mm on ``geometry``, negative inside (``masks.lung_level_set``, whose zero set
+    keeps the mask's volume; a blurred mask's 0.5 level shrinks convex parts by ~sigma^2 / radius).
+    phi is resampled to about ``size_mm`` along each grid axis (trilinear), contoured with
+    ``vtkFlyingEdges3D`` and smoothed as in ``mask_surface``.
+    Returns (points (p, 3) LPS mm, triangles (t, 3) int64) with positive enclosed volume.
+    """
+    phi = np.asarray(phi)
+    if phi.shape != tuple(geometry.array_shape):
+        raise InputError(f"level set shape {phi.shape} does not match the grid (k, j, i) {geometry.array_shape}")
+    inside = phi < 0
+    if not inside.any():
+        raise InputError("level set has no inside (phi < 0 nowhere): cannot build a surface")
+    if not size_mm > 0:
+        raise InputError(f"surface size_mm must be > 0 mm, got {size_mm}")
+    nonzero = np.nonzero(inside)
+    lo_kji = np.maximum(np.array([a.min() for a in nonzero]) - 2, 0)
+    hi_kji = np.minimum(np.array([a.max() for a in nonzero]) + 3, phi.shape)
+    crop = -phi[lo_kji[0]:hi_kji[0], lo_kji[1]:hi_kji[1], lo_kji[2]:hi_kji[2]].astype(np.float32)
+    # one outside layer all round, so the contour closes where the lung touches the grid's border
+    image = np.pad(crop, 1, mode="constant", constant_values=min(float(crop.min()), -1.0))
+    return _contour(image, 0.0, float(image.min()), lo_kji[::-1] - 1, geometry, size_mm, smoothing_iterations,
+                    pass_band, lambda fraction, message: None, "level set too thin for a surface at this size: "
+                    "use a smaller size_mm")
+
+
+def _contour(image: np.ndarray, level: float, outside: float, offset_ijk: np.ndarray, geometry: ImageGeometry,
+             size_mm: float | None, smoothing_iterations: int, pass_band: float, report, thin_message: str):
+    """Contour of ``image`` ((k, j, i), inside > level, grid index = sample index + offset_ijk on
+    ``geometry``), resampled to about ``size_mm`` (None: as it is; ``outside`` fills beyond it),
+    flying edges, windowed sinc, cleaned; outward-wound (points LPS mm, triangles)."""
+    spacing_ijk = np.asarray(geometry.spacing, dtype=float)
     # Optional resampling: new sample n along axis a sits at padded index n * step[a].
     step_ijk = np.ones(3) if size_mm is None else float(size_mm) / spacing_ijk
     if size_mm is not None:
         step_kji = step_ijk[::-1]
         out_shape = tuple(int(np.floor((n - 1) / s)) + 1 for n, s in zip(image.shape, step_kji))
         image = ndimage.affine_transform(image, np.diag(step_kji), output_shape=out_shape, order=1,
-                                         mode="constant", cval=0.0)
+                                         mode="constant", cval=outside)
 
     vtk_spacing = step_ijk * spacing_ijk  # mm between resampled samples along i, j, k
     vtk_image = vtk.vtkImageData()
@@ -210,15 +250,14 @@ def mask_surface(
     report(0.4, "surface: flying edges")
     contour = vtk.vtkFlyingEdges3D()
     contour.SetInputData(vtk_image)
-    contour.SetValue(0, 0.5)
+    contour.SetValue(0, float(level))
     contour.ComputeNormalsOff()
     contour.ComputeGradientsOff()
     contour.ComputeScalarsOff()
     contour.Update()
     surface = contour.GetOutput()
     if surface.GetNumberOfPoints() == 0:
-        raise InputError("mask is too thin for a surface at this size: the smoothed mask never reaches 0.5; "
-                         "use a smaller size_mm or a finer segmentation")
+        raise InputError(thin_message)
     if smoothing_iterations > 0:
         report(0.6, "surface: windowed-sinc smoothing")
         smoother = vtk.vtkWindowedSincPolyDataFilter()
@@ -240,7 +279,7 @@ def mask_surface(
     triangles = triangles[(triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])
                           & (triangles[:, 2] != triangles[:, 0])]
 
-    ijk = points_vtk / spacing_ijk - pad + lo_kji[::-1]
+    ijk = points_vtk / spacing_ijk + offset_ijk
     points = geometry.index_to_lps(ijk)
     if enclosed_volume(points, triangles) < 0:
         triangles = triangles[:, [0, 2, 1]]

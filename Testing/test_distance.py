@@ -143,7 +143,8 @@ def test_mesh_hausdorff_floor_shrinks_with_the_mesh_and_sees_a_fin_thinner_than_
     assert coarse["mesh_size_mm"] == 4.0
     nodes = coarse.pop("boundary_points")
     assert coarse["a_to_b_max"] == pytest.approx(directed_distances(nodes, points_of["sphere"]).max())
-    assert all(isinstance(value, (int, float)) for value in coarse.values())
+    assert all(isinstance(value, (int, float, str, type(None))) for value in coarse.values())  # JSON-ready
+    assert coarse["mesher"] == "stuffing" and coarse["surface_size_mm"] is None
     # the fin's tip (10 mm beyond the sphere) is surface that no 4 mm node comes near
     fin_floor = floors["fin", 4.0]
     assert fin_floor["b_to_a_max"] > 5.0

@@ -1,0 +1,124 @@
+"""Graded tetrahedral meshes of a lung mask with gmsh (optional backend of ``meshing.mesh_mask``).
+
+A uniform lattice cannot hold a wedge thinner than its spacing (the tips of the costophrenic
+recesses), so its boundary misses the EI surface there by up to ~20 mm at the default size, and
+refining it everywhere costs ~1 M tets for a 3-point gain. A graded mesh puts small elements only at
+the boundary: here the surface is the zero set of the mask's smoothed level set (as for the
+stuffing mesher, contoured with triangles of the surface size), kept as gmsh's boundary mesh, and gmsh's HXT
+Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside with a size that grows linearly
+from the surface size at the boundary to the interior size at a depth of ``GRADING_DEPTH`` interior
+sizes.
+
+gmsh (https://gmsh.info, PyPI package ``gmsh``) is GPL-2+; LungFEReg is BSD and does not depend on
+it: it is imported only when this backend is asked for.
+
+Conventions: mask boolean (k, j, i) on an ``ImageGeometry``; points (n, 3) LPS mm; tets (m, 4)
+node indices, positively oriented.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import numpy as np
+
+from . import masks, surfaces
+from .geometry import ImageGeometry
+from .io import InputError
+from .mesh import TetMesh, tet_signed_volumes
+
+log = logging.getLogger(__name__)
+
+#: The element size reaches the interior size this many interior sizes deep into the lung.
+GRADING_DEPTH = 3.0
+#: gmsh's 3D algorithm: 10 = HXT (parallel Delaunay with its own optimiser; on a COPD lung with
+#: 3 mm surface triangles it is 3x faster than the classic Delaunay (1) and its worst tet is
+#: 9-10 degrees against 0.8 without the slow Netgen optimiser).
+ALGORITHM_3D = 10
+
+
+def _import_gmsh():
+    try:
+        import gmsh
+    except ImportError:
+        raise InputError("the gmsh mesher needs the gmsh package (GPL-2+), which is not installed: "
+                         "pip install gmsh, or use the default mesher (stuffing)") from None
+    except OSError as error:  # the wheel's libgmsh needs a few system libraries (libGLU, libXcursor, libXft)
+        raise InputError(f"the gmsh package is installed but its library does not load ({error}); install the "
+                         "missing system library or use the default mesher (stuffing)") from None
+    return gmsh
+
+
+def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size_mm: float,
+                surface_size_mm: float, smoothing_mm: float | None = None,
+                progress: Callable[[float, str], None] | None = None) -> TetMesh:
+    """One graded tet mesh of one or more disjoint masks (each a lung), meshed as separate volumes.
+
+    component_masks: boolean (k, j, i) masks on ``geometry``, pairwise disjoint.
+    size_mm: element size deep inside (mm). surface_size_mm: boundary triangle size (mm).
+    smoothing_mm: Gaussian sigma of each mask's level set (``masks.lung_level_set``, volume kept),
+    whose zero set is contoured at the surface size (``surfaces.level_set_surface``); default
+    surface_size_mm (on COPD 1, sigma = 1.5 mm leaves sub-3 mm wedges whose tets the fine steps
+    invert; 3 mm does not).
+    Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes.
+    Raises InputError when gmsh is missing or a surface cannot be meshed.
+    """
+    if not (np.isfinite(surface_size_mm) and 0 < surface_size_mm <= size_mm):
+        raise InputError(f"surface mesh size must be positive and at most the mesh size {size_mm:g} mm "
+                         f"(got {surface_size_mm} mm)")
+    gmsh = _import_gmsh()
+    report = progress or (lambda fraction, message: None)
+    boundaries = []
+    sigma = surface_size_mm if smoothing_mm is None else float(smoothing_mm)
+    for n, mask in enumerate(component_masks):
+        report(0.3 * n / len(component_masks), f"surface of component {n + 1}/{len(component_masks)}")
+        phi = masks.lung_level_set(mask, geometry, sigma)
+        boundaries.append(surfaces.level_set_surface(phi, geometry, surface_size_mm))
+    report(0.3, "gmsh: graded volume mesh")
+    # interruptible=False: gmsh must not install a SIGINT handler (it fails off the main thread,
+    # e.g. in Slicer's worker or a batch job's thread)
+    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("lung")
+        first_tag, surface_tags = 1, []
+        for points, triangles in boundaries:
+            tag = gmsh.model.addDiscreteEntity(2)
+            gmsh.model.mesh.addNodes(2, tag, np.arange(first_tag, first_tag + len(points)), points.ravel())
+            gmsh.model.mesh.addElementsByType(tag, 2, [], (triangles + first_tag).ravel())
+            first_tag += len(points)
+            surface_tags.append(tag)
+            gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop([tag])])
+        gmsh.model.geo.synchronize()
+        distance = gmsh.model.mesh.field.add("Distance")
+        gmsh.model.mesh.field.setNumbers(distance, "SurfacesList", surface_tags)
+        size = gmsh.model.mesh.field.add("Threshold")
+        gmsh.model.mesh.field.setNumber(size, "InField", distance)
+        for name, value in (("SizeMin", surface_size_mm), ("SizeMax", size_mm), ("DistMin", 0.0),
+                            ("DistMax", GRADING_DEPTH * size_mm)):
+            gmsh.model.mesh.field.setNumber(size, name, float(value))
+        gmsh.model.mesh.field.setAsBackgroundMesh(size)
+        for name, value in (("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.MeshSizeFromPoints", 0),
+                            ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm3D", ALGORITHM_3D),
+                            ("Mesh.Optimize", 1), ("General.NumThreads", 0)):
+            gmsh.option.setNumber(name, value)
+        gmsh.model.mesh.generate(3)
+        node_tags, coordinates, _ = gmsh.model.mesh.getNodes()
+        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
+    except Exception as error:  # gmsh raises plain Exception with its own message
+        raise InputError(f"gmsh could not mesh the lung surface ({error}); try a larger --surface-mesh-size "
+                         "or the default mesher") from None
+    finally:
+        gmsh.finalize()
+    report(0.95, "gmsh: collecting the mesh")
+    points = np.zeros((int(node_tags.max()) + 1, 3))
+    points[node_tags.astype(np.int64)] = coordinates.reshape(-1, 3)
+    used, tets = np.unique(tet_nodes.astype(np.int64), return_inverse=True)
+    tets = tets.reshape(-1, 4)
+    points = points[used]
+    flip = tet_signed_volumes(points, tets) < 0
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    log.info("gmsh: %d tets, %d nodes (surface %.3g mm, interior %.3g mm)", len(tets), len(points),
+             surface_size_mm, size_mm)
+    return TetMesh(points, tets)
