@@ -34,7 +34,9 @@ log = logging.getLogger(__name__)
 GRADING_DEPTH = 3.0
 #: gmsh's 3D algorithm: 10 = HXT (parallel Delaunay with its own optimiser; on a COPD lung with
 #: 3 mm surface triangles it is 3x faster than the classic Delaunay (1) and its worst tet is
-#: 9-10 degrees against 0.8 without the slow Netgen optimiser).
+#: 9-10 degrees against 0.8 without the slow Netgen optimiser). It runs on one thread: with more,
+#: HXT's result depends on the thread timing (172 738 or 172 835 tets for the same COPD 1 mask),
+#: with one it is reproducible, for 10 % more meshing time (5.8 s against 5.2 s).
 ALGORITHM_3D = 10
 
 
@@ -101,7 +103,7 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
         gmsh.model.mesh.field.setAsBackgroundMesh(size)
         for name, value in (("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.MeshSizeFromPoints", 0),
                             ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm3D", ALGORITHM_3D),
-                            ("Mesh.Optimize", 1), ("General.NumThreads", 0)):
+                            ("Mesh.Optimize", 1), ("General.NumThreads", 1)):
             gmsh.option.setNumber(name, value)
         gmsh.model.mesh.generate(3)
         node_tags, coordinates, _ = gmsh.model.mesh.getNodes()

@@ -63,6 +63,8 @@ def test_graded_mesh_of_an_oblique_anisotropic_ellipsoid():
     deep = depth * axes.min() > 6.0
     assert 1.5 < np.median(boundary_edges) < 2.6
     assert np.median(edge_lengths(mesh.points, mesh.tets[deep])) > 2.0 * np.median(boundary_edges)
+    again = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
+    assert np.array_equal(again.tets, mesh.tets) and np.array_equal(again.points, mesh.points)  # reproducible
 
 
 def test_two_lungs_stay_two_volumes():

@@ -120,9 +120,10 @@ def inside_mask(mask: np.ndarray, ijk: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- FE runs
 
-def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, reuse: bool) -> dict:
+def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, reuse: bool,
+           mesher: str = "stuffing") -> dict:
     """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options.
-    fine: a fine method, with "+shift" appended for ``--hilum translate``."""
+    fine: a fine method, with "+shift" appended for ``--hilum translate``. mesher: ``--mesher``."""
     fine, shift = fine.removesuffix("+shift"), fine.endswith("+shift")
     hilum = "translate" if shift else "fixed"
     record = out / "validation_run.json"
@@ -134,9 +135,9 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         mask, geometry = read_mask(ee)
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
-    options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum).validated()
+    options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher).validated()
     command = (f"lungfereg run --ee {ee} --ei {ei} --out {out} --fine {fine}"
-               + (" --hilum translate" if shift else "")
+               + (" --hilum translate" if shift else "") + (f" --mesher {mesher}" if mesher != "stuffing" else "")
                + (f" --mesh-size {size:.4f}" if size else "") + " --overwrite")
     COMMANDS.append(command)
     log(f"$ {command}")
@@ -285,6 +286,8 @@ def fe_metrics(entry: dict) -> dict:
     """The report's numbers from one run's summary.json."""
     s = entry["summary"]
     return {"mesh": s["mesh"], "mesh_size_mm": s["options"]["mesh_size_mm"], "solver": s["options"]["solver"],
+            "mesher": s["options"].get("mesher", "stuffing"),
+            "surface_mesh_size_mm": s["options"].get("surface_mesh_size_mm"),
             "loads_coarse_kPa": s["loads"]["coarse"], "loads_fine": s["loads"]["fine"],
             "coarse_rms_residual_mm": s["loads"]["coarse_rms_residual_mm"],
             "fine_rms_residual_mm": s["loads"]["fine_rms_residual_mm"], "regions": s["regions"],
@@ -317,17 +320,19 @@ def hausdorff_split(out: Path) -> dict:
             "worst_1pct_forward_regions": {REGION_NAMES[int(k)]: int(c) for k, c in zip(names, counts)}}
 
 
-def hausdorff_floor(ei: Path, out: Path, size_mm: float, length_mm: float, cache: dict) -> dict:
+def hausdorff_floor(ei: Path, out: Path, size_mm: float, length_mm: float, cache: dict,
+                    mesher: str = "stuffing", surface_size_mm: float | None = None) -> dict:
     """The run's Hausdorff distance next to what its mesh size allows (``distance.mesh_hausdorff_floor``:
-    the EI mask meshed with the run's lattice spacing, its boundary nodes against the run's true EI
+    the EI mask meshed with the run's mesher and sizes, its boundary nodes against the run's true EI
     surface), and the predicted nodes against that EI mesh's boundary nodes (the paper's eq. 3 when
-    the EI lung is meshed too). ``cache`` keeps the floor mesh per (EI mask, size)."""
-    key = (str(ei), round(size_mm, 6))
+    the EI lung is meshed too). ``cache`` keeps the floor mesh per (EI mask, mesher, sizes)."""
+    key = (str(ei), mesher, round(size_mm, 6), surface_size_mm and round(surface_size_mm, 6))
     if key not in cache:
         mask, geometry = read_mask(ei)
         ei_points = mesh_io.read_vtp(out / "surface_ei.vtp")[0]
         cache[key] = distance.mesh_hausdorff_floor(mask, geometry, size_mm, ei_points,
-                                                    characteristic_length_mm=length_mm)
+                                                    characteristic_length_mm=length_mm, mesher=mesher,
+                                                    surface_size_mm=surface_size_mm)
     floor = dict(cache[key])
     ei_nodes = floor.pop("boundary_points")
     predicted = mesh_io.read_vtp(out / "surface_error.vtp")[0]
@@ -357,12 +362,13 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         label = fine if tets is None else f"{fine}, ~{tets // 1000}k tets"
         out = args.out / name / (fine if tets is None else f"{fine}_{tets}")
         try:
-            entry = fe_run(ee, ei, out, fine, tets, args.reuse)
+            entry = fe_run(ee, ei, out, fine, tets, args.reuse, args.mesher)
             run = fe_metrics(entry)
             run["folder"] = str(out)
             run["hausdorff_split"] = hausdorff_split(out)
             run["hausdorff_floor"] = hausdorff_floor(ei, out, run["mesh_size_mm"],
-                                                     run["surface_error"]["characteristic_length_mm"], floors)
+                                                     run["surface_error"]["characteristic_length_mm"], floors,
+                                                     args.mesher, run["surface_mesh_size_mm"])
             if number is not None:
                 fe_lung, _ = read_mask(out / "lung_mask.nii.gz")
                 in_fe = inside_mask(fe_lung, exp_ijk)
@@ -385,7 +391,8 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         for size in args.floor_sizes:
             log(f"{name}: the Hausdorff floor at h = {size} mm")
             f = hausdorff_floor(ei, Path(first["folder"]), size, first["surface_error"]["characteristic_length_mm"],
-                                floors)
+                                floors, args.mesher,
+                                meshing.GRADED_SURFACE_FRACTION * size if args.mesher == "gmsh" else None)
             f.pop("vs_ei_mesh")
             case["floor_by_size"].append(f)
     if number is not None:
@@ -623,6 +630,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fine-mesh-cases", default="copd1", help="cases for --fine-mesh-tets")
     parser.add_argument("--floor-sizes", default="",
                         help="comma-separated mesh sizes (mm) at which to also report each case's Hausdorff floor")
+    parser.add_argument("--mesher", choices=meshing.MESHERS, default="stuffing",
+                        help="the runs' --mesher (gmsh: graded, boundary a third of the mesh size); the floors "
+                             "use the same mesher")
     parser.add_argument("--no-niftyreg", action="store_true", help="skip the NiftyReg baseline")
     parser.add_argument("--threads", type=int, default=2, help="reg_f3d -omp threads")
     parser.add_argument("--reuse", action="store_true", help="reuse FE runs and baselines cached in --out")
