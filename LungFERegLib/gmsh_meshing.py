@@ -76,7 +76,12 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     for n, mask in enumerate(component_masks):
         report(0.3 * n / len(component_masks), f"surface of component {n + 1}/{len(component_masks)}")
         phi = masks.lung_level_set(mask, geometry, sigma)
-        boundaries.append(surfaces.level_set_surface(phi, geometry, surface_size_mm))
+        points, triangles = surfaces.level_set_surface(phi, geometry, surface_size_mm)
+        if not surfaces.is_watertight(triangles):  # gmsh would only say "HXT 3D mesh failed"
+            raise InputError(f"the surface of lung component {n + 1} is not closed at {surface_size_mm:.3g} mm "
+                             "(a one-voxel bridge or pinch in the mask); try another --surface-mesh-size or the "
+                             "default mesher")
+        boundaries.append((points, triangles))
     report(0.3, "gmsh: graded volume mesh")
     # interruptible=False: gmsh must not install a SIGINT handler (it fails off the main thread,
     # e.g. in Slicer's worker or a batch job's thread)

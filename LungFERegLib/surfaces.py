@@ -217,9 +217,11 @@ def level_set_surface(phi: np.ndarray, geometry: ImageGeometry, size_mm: float, 
     lo_kji = np.maximum(np.array([a.min() for a in nonzero]) - 2, 0)
     hi_kji = np.minimum(np.array([a.max() for a in nonzero]) + 3, phi.shape)
     crop = -phi[lo_kji[0]:hi_kji[0], lo_kji[1]:hi_kji[1], lo_kji[2]:hi_kji[2]].astype(np.float32)
-    # one outside layer all round, so the contour closes where the lung touches the grid's border
-    image = np.pad(crop, 1, mode="constant", constant_values=min(float(crop.min()), -1.0))
-    return _contour(image, 0.0, float(image.min()), lo_kji[::-1] - 1, geometry, size_mm, smoothing_iterations,
+    # outside layers all round, more than one resampling step deep: the last resampled sample
+    # along an axis may fall up to a step short of the crop's end, and must still be outside
+    pad = int(np.ceil(size_mm / min(geometry.spacing))) + 2
+    image = np.pad(crop, pad, mode="constant", constant_values=min(float(crop.min()), -1.0))
+    return _contour(image, 0.0, float(image.min()), lo_kji[::-1] - pad, geometry, size_mm, smoothing_iterations,
                     pass_band, lambda fraction, message: None, "level set too thin for a surface at this size: "
                     "use a smaller size_mm")
 

@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
-from LungFERegLib.surfaces import (enclosed_volume, from_polydata, is_watertight, mask_surface,
+from LungFERegLib.masks import lung_level_set
+from LungFERegLib.surfaces import (enclosed_volume, from_polydata, is_watertight, level_set_surface, mask_surface,
                                    surface_area, to_polydata, vertex_normals)
 
 SPACING = (0.8, 1.1, 1.4)
@@ -44,6 +45,32 @@ def test_sphere_surface_matches_analytic(name, size_mm):
     assert abs(np.mean(r - radius)) < 0.1
     normals = vertex_normals(points, triangles)
     assert np.einsum("ij,ij->i", normals, (points - centre) / r[:, None]).min() > 0.9
+
+
+@pytest.mark.parametrize("size_mm", [1.3, 2.2, 3.1, 4.7])
+def test_level_set_surface_is_closed_keeps_the_volume_and_sits_on_the_sphere(size_mm):
+    """Triangles of about size_mm on the zero set of the volume-keeping level set, for resampling
+    steps of 1.6-6 voxels (a step longer than the crop's margin once left the surface open where
+    the last sample fell short of the lung's end), also where the sphere is cut by the grid. The
+    contour of the resampled level set cuts corners: its volume falls short by about (s / R)^2
+    (measured 1.3 / 4.7 / 9.4 % at s = 1.3 / 2.2 / 3.1 mm, R = 9 mm)."""
+    radius = 9.0
+    for centre_ijk in ((19.3, 15.2, 12.4), (3.0, 15.2, 12.4)):
+        mask, geometry, centre = sphere_mask(GRIDS["reflected_oblique"], radius, centre_ijk)
+        phi = lung_level_set(mask, geometry, 1.0)
+        points, triangles = level_set_surface(phi, geometry, size_mm)
+        assert is_watertight(triangles)
+        volume = enclosed_volume(points, triangles)
+        assert volume > 0
+        edges = np.linalg.norm(points[triangles] - points[np.roll(triangles, 1, axis=1)], axis=2)
+        assert 0.4 * size_mm < np.median(edges) < 1.2 * size_mm
+        if centre_ijk[0] > 10 and size_mm < 4:
+            expected = mask.sum() * np.prod(SPACING)
+            assert 1 - 1.2 * (size_mm / radius) ** 2 - 0.01 < volume / expected < 1.005
+            r = np.linalg.norm(points - centre, axis=1)
+            assert np.abs(r - radius).max() < 0.1 * size_mm**2 + 0.4
+    with pytest.raises(InputError, match="no inside"):
+        level_set_surface(np.ones_like(phi), geometry, 2.0)
 
 
 def test_mask_touching_border_is_closed():
