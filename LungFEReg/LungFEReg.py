@@ -133,6 +133,17 @@ class Material(enum.Enum):
         return self.value
 
 
+class Mesher(enum.Enum):
+    """Tet mesher (LungFERegLib.meshing.MESHERS): uniform isosurface stuffing, or graded with the
+    optional gmsh package."""
+
+    STUFFING = "stuffing"
+    GMSH = "gmsh"
+
+    def label(self) -> str:
+        return self.value
+
+
 class Solver(enum.Enum):
     """Linear solver choice passed to the library."""
 
@@ -164,6 +175,8 @@ class LungFERegParameterNode:
     youngsModulusKPa: Annotated[float, WithinRange(0.01, 1.0e6)] = 1.0
     poissonRatio: Annotated[float, WithinRange(0.0, 0.499)] = 0.3
     meshSizeMm: Annotated[float, WithinRange(0.0, 50.0)] = 0.0
+    mesher: Mesher = Mesher.STUFFING
+    surfaceMeshSizeMm: Annotated[float, WithinRange(0.0, 50.0)] = 0.0
     fineMethod: FineMethod = FineMethod.AUTO
     material: Material = Material.LINEAR
     fieldSpacingMm: Annotated[float, WithinRange(0.0, 500.0)] = 0.0
@@ -483,6 +496,8 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
         regionalModuli = slicer_adapter.regional_moduli_from_gui(p.stiffnessMap is not None, p.regionalModuli)
         options = pipeline.RegistrationOptions(
             mesh_size_mm=p.meshSizeMm if p.meshSizeMm > 0 else None,
+            mesher=p.mesher.value,
+            surface_mesh_size_mm=p.surfaceMeshSizeMm if p.surfaceMeshSizeMm > 0 else None,
             youngs_modulus_kpa=p.youngsModulusKPa,
             poisson_ratio=p.poissonRatio,
             fine=p.fineMethod.value,
@@ -776,6 +791,8 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.test_LungFERegCancel()
         self.setUp()
         self.test_LungFERegParameterNodeStiffnessMaterial()
+        self.setUp()
+        self.test_LungFERegParameterNodeGradedMesher()
 
     def _ensureDependencies(self):
         # pip_ensure skips installing under --testing, so the test installs explicitly.
@@ -888,6 +905,34 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         p.regionalModuli = ""
         with self.assertRaises(InputError):  # a map without moduli is refused, naming both widgets
             logic.processParameterNode(p)
+
+    def test_LungFERegParameterNodeGradedMesher(self):
+        """The mesher widgets reach the library: with gmsh installed, a graded mesh whose boundary
+        triangles are the surface mesh size; without it, an error that says how to install it."""
+        self.delayDisplay("Graded mesher from the parameter node")
+        self._ensureDependencies()
+        logic = LungFERegLogic()
+        inputs = logic.loadPhantom()
+        p = logic.getParameterNode()
+        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
+        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
+        p.referenceVolume = inputs["ee_ct"]
+        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.NONE, False
+        p.mesher, p.surfaceMeshSizeMm = Mesher.GMSH, 1.5
+        p.createModels = p.createTransform = False
+        try:
+            import gmsh  # noqa: F401
+        except (ImportError, OSError):
+            with self.assertRaisesRegex(InputError, "pip_install"):
+                logic.processParameterNode(p)
+            return
+        result = logic.processParameterNode(p)["result"]
+        options = result.summary["options"]
+        self.assertEqual(options["mesher"], "gmsh")
+        self.assertEqual(options["surface_mesh_size_mm"], 1.5)
+        edges = result.ee_mesh.points[result.facets] - result.ee_mesh.points[np.roll(result.facets, 1, axis=1)]
+        self.assertLess(float(np.median(np.linalg.norm(edges, axis=2))), 2.0)
         self.delayDisplay("Parameter node test passed")
 
     def test_LungFERegCancel(self):

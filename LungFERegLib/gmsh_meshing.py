@@ -45,7 +45,8 @@ def _import_gmsh():
         import gmsh
     except ImportError:
         raise InputError("the gmsh mesher needs the gmsh package (GPL-2+), which is not installed: "
-                         "pip install gmsh, or use the default mesher (stuffing)") from None
+                         "pip install gmsh (in Slicer's Python console: slicer.util.pip_install('gmsh')), "
+                         "or use the default mesher (stuffing)") from None
     except OSError as error:  # the wheel's libgmsh needs a few system libraries (libGLU, libXcursor, libXft)
         raise InputError(f"the gmsh package is installed but its library does not load ({error}); install the "
                          "missing system library or use the default mesher (stuffing)") from None

@@ -98,8 +98,8 @@ class RegistrationOptions:
             raise InputError(f"unknown mesher {self.mesher!r}; choose {' or '.join(meshing.MESHERS)}")
         if self.surface_mesh_size_mm is not None:
             if self.mesher != "gmsh":
-                raise InputError("--surface-mesh-size sets the graded mesher's boundary size; add --mesher gmsh "
-                                 "or drop it")
+                raise InputError("a surface mesh size (--surface-mesh-size) sets the graded mesher's boundary size: "
+                                 "choose the gmsh mesher (--mesher gmsh) or leave the surface size unset")
             if not (np.isfinite(self.surface_mesh_size_mm) and self.surface_mesh_size_mm > 0):
                 raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):

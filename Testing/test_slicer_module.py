@@ -106,7 +106,7 @@ def test_bound_widgets_match_parameter_types():
     """Each SlicerParameterName names a parameter whose type the widget's connector accepts
     (parameterNodeWrapper picks connectors by exact widget class and unannotated type)."""
     annotations = _parameter_annotations()
-    enums = {"FineMethod", "Solver", "Material"}
+    enums = {"FineMethod", "Solver", "Material", "Mesher"}
     accepted = {"QDoubleSpinBox": {"float"}, "QCheckBox": {"bool"}, "QLineEdit": {"str"}, "QComboBox": enums}
     bound = {}
     for name, (cls, element) in _ui_widgets().items():
@@ -139,6 +139,10 @@ def test_enum_values_match_the_library():
     materials = next(n for n in pipeline.body if isinstance(n, ast.Assign)
                      and getattr(n.targets[0], "id", None) == "MATERIALS")
     assert sorted(_enum_values("Material")) == sorted(ast.literal_eval(materials.value))
+    meshing = ast.parse((LIBRARY / "meshing.py").read_text())
+    meshers = next(n for n in meshing.body if isinstance(n, ast.Assign)
+                   and getattr(n.targets[0], "id", None) == "MESHERS")
+    assert sorted(_enum_values("Mesher")) == sorted(ast.literal_eval(meshers.value))
 
 
 def test_module_level_imports_are_slicer_bundled():
