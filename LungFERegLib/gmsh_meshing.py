@@ -7,7 +7,9 @@ the boundary: here the surface is the zero set of the mask's smoothed level set 
 stuffing mesher, contoured with triangles of the surface size), kept as gmsh's boundary mesh, and gmsh's HXT
 Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside with a size that grows linearly
 from the surface size at the boundary to the interior size at a depth of ``GRADING_DEPTH`` interior
-sizes.
+sizes; gmsh's Netgen optimiser then improves the worst tets. Unlike the stuffing mesher there is
+no angle guarantee: on the real lungs the worst tet is 8-11.5 degrees, with at most 2 of ~180 k
+below 10.
 
 gmsh (https://gmsh.info, PyPI package ``gmsh``) is GPL-2+; LungFEReg is BSD and does not depend on
 it: it is imported only when this backend is asked for.
@@ -32,12 +34,16 @@ log = logging.getLogger(__name__)
 
 #: The element size reaches the interior size this many interior sizes deep into the lung.
 GRADING_DEPTH = 3.0
-#: gmsh's 3D algorithm: 10 = HXT (parallel Delaunay with its own optimiser; on a COPD lung with
-#: 3 mm surface triangles it is 3x faster than the classic Delaunay (1) and its worst tet is
-#: 9-10 degrees against 0.8 without the slow Netgen optimiser). It runs on one thread: with more,
-#: HXT's result depends on the thread timing (172 738 or 172 835 tets for the same COPD 1 mask),
-#: with one it is reproducible, for 10 % more meshing time (5.8 s against 5.2 s).
+#: gmsh's 3D algorithm: 10 = HXT (Delaunay with its own optimiser; on a COPD lung with 3 mm surface
+#: triangles 3x faster than the classic Delaunay (1), whose worst tet is 0.8 degrees). It runs on
+#: one thread: with more, HXT's result depends on the thread timing (172 738 or 172 835 tets for
+#: the same COPD 1 mask); with one it is reproducible, for 10 % more meshing time.
 ALGORITHM_3D = 10
+#: Then one pass of gmsh's Netgen optimiser: worst dihedral angle on the EE masks of N25 / COPD 1-3
+#: 10.5 / 10.0 / 11.5 / 8.3 degrees with 0 / 1 / 0 / 2 tets below 10 (HXT alone: 4.7 / 9.7 / 9.5 /
+#: 9.4 with 9 / 3 / 2 / 2), for about 13 s more (5-6 s -> 16-20 s for 160-190 k tets). What stays
+#: below 10 degrees has a boundary edge: a surface crease the optimiser may not move.
+OPTIMISER = "Netgen"
 
 
 def _import_gmsh():
@@ -112,6 +118,8 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
                             ("Mesh.Optimize", 1), ("General.NumThreads", 1)):
             gmsh.option.setNumber(name, value)
         gmsh.model.mesh.generate(3)
+        report(0.7, "gmsh: optimising the tets")
+        gmsh.model.mesh.optimize(OPTIMISER)
         node_tags, coordinates, _ = gmsh.model.mesh.getNodes()
         _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
     except Exception as error:  # gmsh raises plain Exception with its own message
