@@ -2,14 +2,14 @@
 
 A uniform lattice cannot hold a wedge thinner than its spacing (the tips of the costophrenic
 recesses), so its boundary misses the EI surface there by up to ~20 mm at the default size, and
-refining it everywhere costs ~1 M tets for a 3-point gain. A graded mesh puts small elements only at
-the boundary: here the surface is the zero set of the mask's smoothed level set (as for the
-stuffing mesher, contoured with triangles of the surface size), kept as gmsh's boundary mesh, and gmsh's HXT
-Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside with a size that grows linearly
-from the surface size at the boundary to the interior size at a depth of ``GRADING_DEPTH`` interior
-sizes; gmsh's Netgen optimiser then improves the worst tets. Unlike the stuffing mesher there is
-no angle guarantee: on the real lungs the worst tet is 8-11.5 degrees, with at most 2 of ~180 k
-below 10.
+refining it everywhere costs ~1 M tets for a 3-point gain. A graded mesh puts small elements only
+at the boundary: here the surface is the zero set of the mask's smoothed level set (as for the
+stuffing mesher), contoured with triangles of the surface size and kept as gmsh's boundary mesh;
+gmsh's HXT Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside with a size that
+grows linearly from the surface size at the boundary to the interior size at a depth of
+``GRADING_DEPTH`` interior sizes, and gmsh's Netgen optimiser improves the worst tets. Unlike
+the stuffing mesher there is no angle guarantee: on the real lungs the worst tet is 8-11.5
+degrees, with at most 2 of ~180 k below 10.
 
 gmsh (https://gmsh.info, PyPI package ``gmsh``) is GPL-2+; LungFEReg is BSD and does not depend on
 it: it is imported only when this backend is asked for.
@@ -68,8 +68,9 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     size_mm: element size deep inside (mm). surface_size_mm: boundary triangle size (mm).
     smoothing_mm: Gaussian sigma of each mask's level set (``masks.lung_level_set``, volume kept),
     whose zero set is contoured at the surface size (``surfaces.level_set_surface``); default
-    surface_size_mm (on COPD 1, sigma = 1.5 mm leaves sub-3 mm wedges whose tets the fine steps
-    invert; 3 mm does not).
+    surface_size_mm. Less keeps thinner wedges, whose tets the fine steps fold: on COPD 1 (with a
+    blurred-mask surface) sigma = 1.5 mm made springs stop at the coarse fit, HD 10.5 %, where
+    3 mm reached 8.3 %.
     Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes.
     Raises InputError when gmsh is missing or a surface cannot be meshed.
     """

@@ -519,7 +519,7 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     the lungs never bridges them.
     mask: boolean (k, j, i) on ``geometry``. size_mm: lattice spacing h (default
     ``default_mesh_size``). smoothing_mm: Gaussian sigma of the level set (default h / 2; with
-    gmsh, of the mask before its surface is contoured, default the surface size).
+    gmsh, of the level set whose zero set is the boundary, default the surface size).
     mesher: one of ``MESHERS``: "stuffing" (uniform lattice, this module) or "gmsh" (graded:
     boundary triangles of ``surface_size_mm``, default h / 3, growing to h inside;
     ``gmsh_meshing``, needs the optional gmsh package).
