@@ -14,9 +14,10 @@ checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
 [--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,none]
-[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--no-niftyreg] [--reuse]``.
-Expensive results are cached in --out and reused with --reuse. Writes
-benchmarks/results/validate_real.md and .json.
+[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh] [--no-niftyreg]
+[--reuse] [--report PATH.md]``. Expensive results are cached in --out and reused with --reuse.
+Writes benchmarks/results/validate_real.md and .json (``--report``: elsewhere; the graded-mesh
+run is in validate_real_gmsh.md).
 """
 
 from __future__ import annotations
