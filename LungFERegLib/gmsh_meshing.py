@@ -24,6 +24,8 @@ import logging
 from typing import Callable
 
 import numpy as np
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 
 from . import masks, surfaces
 from .geometry import ImageGeometry
@@ -59,6 +61,28 @@ def _import_gmsh():
     return gmsh
 
 
+def _volume_shells(points: np.ndarray, triangles: np.ndarray, min_volume_mm3: float) -> list:
+    """The closed shells (connected pieces) of a watertight surface that enclose at least
+    ``min_volume_mm3``, each as (points, triangles) over its own vertices. Smoothing can cut a
+    thin appendage off a lung: a piece big enough for tets is meshed as a volume of its own (as
+    the stuffing mesher would), a smaller speck is dropped, since gmsh fails on it (COPD 3's EI
+    surface at 2.3 mm had a 0.2 mm^3 shell of 24 triangles)."""
+    n_points = len(points)
+    adjacency = sparse.coo_matrix((np.ones(triangles.size), (np.repeat(triangles[:, 0], 3), triangles.ravel())),
+                                  shape=(n_points, n_points))
+    _, label = connected_components(adjacency, directed=False)
+    shells = []
+    for piece in np.unique(label[triangles[:, 0]]):
+        own = triangles[label[triangles[:, 0]] == piece]
+        used, local = np.unique(own, return_inverse=True)
+        volume = surfaces.enclosed_volume(points[used], local.reshape(-1, 3))
+        if volume >= min_volume_mm3:
+            shells.append((points[used], local.reshape(-1, 3)))
+        else:
+            log.info("gmsh: dropping a closed surface piece of %d triangles enclosing %.3g mm^3", len(own), volume)
+    return shells
+
+
 def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size_mm: float,
                 surface_size_mm: float, smoothing_mm: float | None = None,
                 progress: Callable[[float, str], None] | None = None) -> TetMesh:
@@ -89,7 +113,7 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
             raise InputError(f"the surface of lung component {n + 1} is not closed at {surface_size_mm:.3g} mm "
                              "(a one-voxel bridge or pinch in the mask); try another --surface-mesh-size or the "
                              "default mesher")
-        boundaries.append((points, triangles))
+        boundaries += _volume_shells(points, triangles, min_volume_mm3=surface_size_mm**3)
     report(0.3, "gmsh: graded volume mesh")
     # interruptible=False: gmsh must not install a SIGINT handler (it fails off the main thread,
     # e.g. in Slicer's worker or a batch job's thread)

@@ -148,3 +148,25 @@ def test_mesher_options_on_the_command_line():
         _options_from(build_parser().parse_args([*run, "--mesher", "gmsh", "--surface-mesh-size", "-1"]))
     with pytest.raises(SystemExit):
         build_parser().parse_args([*run, "--mesher", "tetgen"])
+
+
+def test_a_piece_cut_off_by_smoothing_is_meshed_on_its_own_and_a_speck_is_dropped():
+    """A sphere with a blob on a 0.8 mm tendril: smoothing cuts the tendril, so the one mask
+    component has two closed shells. A blob big enough for tets becomes its own volume (as with
+    the stuffing mesher); a speck smaller than one tet is dropped instead of failing gmsh."""
+    _gmsh_or_skip()
+    from LungFERegLib.gmsh_meshing import _volume_shells
+    from LungFERegLib.surfaces import level_set_surface
+
+    g = grid_around((0.0, 0.0, 0.0), 30.0, (0.7, 0.8, 0.9), OBLIQUE)
+    x = g.voxel_centres_lps()
+    tendril = (np.abs(x[..., 1]) < 0.4) & (np.abs(x[..., 2]) < 0.4) & (x[..., 0] > 0) & (x[..., 0] < 22)
+    for blob_radius, pieces in ((4.5, 2), (3.2, 1)):
+        mask = (np.linalg.norm(x, axis=-1) < 14) | tendril | (np.linalg.norm(x - [22, 0, 0], axis=-1) < blob_radius)
+        assert masks.clean_lung_mask(mask, g)[1] == 1  # one mask component
+        phi = masks.lung_level_set(masks.clean_lung_mask(mask, g)[0], g, 2.0)
+        shells = _volume_shells(*level_set_surface(phi, g, 2.0), min_volume_mm3=0.0)
+        assert len(shells) == 2  # the tendril is gone from the smoothed surface
+        mesh = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
+        assert node_components(mesh.n_nodes, mesh.tets)[0] == pieces
+        assert (tet_signed_volumes(mesh.points, mesh.tets) > 0).all()
