@@ -905,6 +905,7 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         p.regionalModuli = ""
         with self.assertRaises(InputError):  # a map without moduli is refused, naming both widgets
             logic.processParameterNode(p)
+        self.delayDisplay("Parameter node test passed")
 
     def test_LungFERegParameterNodeGradedMesher(self):
         """The mesher widgets reach the library: with gmsh installed, a graded mesh whose boundary
@@ -933,7 +934,7 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.assertEqual(options["surface_mesh_size_mm"], 1.5)
         edges = result.ee_mesh.points[result.facets] - result.ee_mesh.points[np.roll(result.facets, 1, axis=1)]
         self.assertLess(float(np.median(np.linalg.norm(edges, axis=2))), 2.0)
-        self.delayDisplay("Parameter node test passed")
+        self.delayDisplay("Graded mesher test passed")
 
     def test_LungFERegCancel(self):
         self.delayDisplay("Checking cancel")
