@@ -84,15 +84,15 @@ def _volume_shells(points: np.ndarray, triangles: np.ndarray, min_volume_mm3: fl
 
 
 def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size_mm: float,
-                surface_size_mm: float, smoothing_mm: float | None = None,
+                surface_size_mm: float, smoothing_mm: float,
                 progress: Callable[[float, str], None] | None = None) -> TetMesh:
     """One graded tet mesh of one or more disjoint masks (each a lung), meshed as separate volumes.
 
     component_masks: boolean (k, j, i) masks on ``geometry``, pairwise disjoint.
     size_mm: element size deep inside (mm). surface_size_mm: boundary triangle size (mm).
     smoothing_mm: Gaussian sigma of each mask's level set (``masks.lung_level_set``, volume kept),
-    whose zero set is contoured at the surface size (``surfaces.level_set_surface``); default
-    surface_size_mm. Less keeps thinner wedges, whose tets the fine steps fold: on COPD 1 (with a
+    whose zero set is contoured at the surface size (``surfaces.level_set_surface``);
+    ``meshing.mesher_sizes`` defaults it to surface_size_mm. Less keeps thinner wedges, whose tets the fine steps fold: on COPD 1 (with a
     blurred-mask surface) sigma = 1.5 mm made springs stop at the coarse fit, HD 10.5 %, where
     3 mm reached 8.3 %.
     Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes.
@@ -104,10 +104,9 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     gmsh = _import_gmsh()
     report = progress or (lambda fraction, message: None)
     boundaries = []
-    sigma = surface_size_mm if smoothing_mm is None else float(smoothing_mm)
     for n, mask in enumerate(component_masks):
         report(0.3 * n / len(component_masks), f"surface of component {n + 1}/{len(component_masks)}")
-        phi = masks.lung_level_set(mask, geometry, sigma)
+        phi = masks.lung_level_set(mask, geometry, smoothing_mm)
         points, triangles = surfaces.level_set_surface(phi, geometry, surface_size_mm)
         if not surfaces.is_watertight(triangles):  # gmsh would only say "HXT 3D mesh failed"
             raise InputError(f"the surface of lung component {n + 1} is not closed at {surface_size_mm:.3g} mm "

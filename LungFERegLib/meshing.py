@@ -509,6 +509,23 @@ def default_mesh_size(mask: np.ndarray, geometry: ImageGeometry, target_tets: in
     return float(max(h, min(geometry.spacing)))
 
 
+def mesher_sizes(mesher: str, size_mm: float, surface_size_mm: float | None = None,
+                 smoothing_mm: float | None = None) -> tuple[float | None, float]:
+    """The sizes ``mesh_mask`` uses for mesh size h = ``size_mm`` (mm): (boundary triangle size,
+    None with stuffing; Gaussian sigma of the level set). Defaults: stuffing sigma = h / 2; gmsh
+    boundary GRADED_SURFACE_FRACTION * h and sigma = that boundary size. Raises InputError for
+    an unknown mesher or a surface size without the graded mesher."""
+    if mesher not in MESHERS:
+        raise InputError(f"unknown mesher {mesher!r}; choose {' or '.join(MESHERS)}")
+    if mesher != "gmsh":
+        if surface_size_mm is not None:
+            raise InputError("a surface mesh size needs the graded mesher: add mesher 'gmsh' (--mesher gmsh) "
+                             "or drop it")
+        return None, (0.5 * float(size_mm) if smoothing_mm is None else float(smoothing_mm))
+    surface = GRADED_SURFACE_FRACTION * float(size_mm) if surface_size_mm is None else float(surface_size_mm)
+    return surface, (surface if smoothing_mm is None else float(smoothing_mm))
+
+
 def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None = None,
               smoothing_mm: float | None = None, progress: ProgressCallback | None = None,
               mesher: str = "stuffing", surface_size_mm: float | None = None) -> TetMesh:
@@ -525,24 +542,19 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     ``gmsh_meshing``, needs the optional gmsh package).
     Returns a TetMesh in LPS mm.
     """
-    if mesher not in MESHERS:
-        raise InputError(f"unknown mesher {mesher!r}; choose {' or '.join(MESHERS)}")
-    if surface_size_mm is not None and mesher != "gmsh":
-        raise InputError("a surface mesh size needs the graded mesher: add mesher 'gmsh' (--mesher gmsh) or drop it")
     report = progress or (lambda fraction, message: None)
     report(0.0, "cleaning the mask")
     clean, _ = masks.clean_lung_mask(mask, geometry)
     h = default_mesh_size(clean, geometry) if size_mm is None else float(size_mm)
     if not np.isfinite(h) or h <= 0:
         raise InputError(f"mesh size must be a positive length in mm (got {size_mm})")
+    surface, sigma = mesher_sizes(mesher, h, surface_size_mm, smoothing_mm)
     labels, n_parts = ndimage.label(clean, structure=masks.CONNECTIVITY_26)
     if mesher == "gmsh":
         from .gmsh_meshing import graded_mesh
 
-        surface = GRADED_SURFACE_FRACTION * h if surface_size_mm is None else float(surface_size_mm)
         return graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
-                           smoothing_mm=smoothing_mm, progress=progress)
-    sigma = 0.5 * h if smoothing_mm is None else float(smoothing_mm)
+                           smoothing_mm=sigma, progress=progress)
     points, tets, offset = [], [], 0
     for part in range(1, n_parts + 1):
         start = (part - 1) / n_parts

@@ -343,15 +343,6 @@ def _element_moduli(mesh: TetMesh, options: RegistrationOptions, labels: np.ndar
     return regional.youngs_modulus_kpa, record
 
 
-def _surface_mesh_size(options: RegistrationOptions, size_mm: float) -> float | None:
-    """The graded mesher's boundary size (mm) for interior size ``size_mm``; None with stuffing."""
-    if options.mesher != "gmsh":
-        return None
-    if options.surface_mesh_size_mm is not None:
-        return float(options.surface_mesh_size_mm)
-    return meshing.GRADED_SURFACE_FRACTION * float(size_mm)
-
-
 def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry,
                    options: RegistrationOptions):
     """The EE and EI masks on the grids the geometry stages work on: each as given, or, when its
@@ -364,7 +355,7 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
     ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
     ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
-    size = _surface_mesh_size(options, size) or size
+    size = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm)[0] or size
     out = []
     for name, mask, geometry in (("EE", ee_mask, ee_geometry), ("EI", ei_mask, ei_geometry)):
         factors = masks.block_factors(geometry, WORKING_SPACING_FRACTION * size)
@@ -522,8 +513,8 @@ def register(
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_clean, ee_geometry)
     if options.fine == "pressure-field":
         _field_spacing(options, size, length)  # refuse a spacing finer than the mesh before meshing
-    surface_size = _surface_mesh_size(options, size)
-    smoothing = options.smoothing_mm if options.smoothing_mm is not None else (surface_size or 0.5 * size)
+    surface_size, smoothing = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm,
+                                                   options.smoothing_mm)
     mesh = meshing.mesh_mask(ee_clean, ee_geometry, size_mm=size, smoothing_mm=smoothing,
                              progress=stages.sub, mesher=options.mesher, surface_size_mm=surface_size)
     quality = meshing.mesh_quality(mesh)

@@ -392,8 +392,7 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         for size in args.floor_sizes:
             log(f"{name}: the Hausdorff floor at h = {size} mm")
             f = hausdorff_floor(ei, Path(first["folder"]), size, first["surface_error"]["characteristic_length_mm"],
-                                floors, args.mesher,
-                                meshing.GRADED_SURFACE_FRACTION * size if args.mesher == "gmsh" else None)
+                                floors, args.mesher, meshing.mesher_sizes(args.mesher, size)[0])
             f.pop("vs_ei_mesh")
             case["floor_by_size"].append(f)
     if number is not None:
