@@ -24,13 +24,11 @@ import logging
 from typing import Callable
 
 import numpy as np
-from scipy import sparse
-from scipy.sparse.csgraph import connected_components
 
 from . import masks, surfaces
 from .geometry import ImageGeometry
 from .io import InputError
-from .mesh import TetMesh, tet_signed_volumes
+from .mesh import TetMesh, node_components, tet_signed_volumes
 
 log = logging.getLogger(__name__)
 
@@ -67,10 +65,7 @@ def _volume_shells(points: np.ndarray, triangles: np.ndarray, min_volume_mm3: fl
     thin appendage off a lung: a piece big enough for tets is meshed as a volume of its own (as
     the stuffing mesher would), a smaller speck is dropped, since gmsh fails on it (COPD 3's EI
     surface at 2.3 mm had a 0.2 mm^3 shell of 24 triangles)."""
-    n_points = len(points)
-    adjacency = sparse.coo_matrix((np.ones(triangles.size), (np.repeat(triangles[:, 0], 3), triangles.ravel())),
-                                  shape=(n_points, n_points))
-    _, label = connected_components(adjacency, directed=False)
+    _, label = node_components(len(points), triangles)
     shells = []
     for piece in np.unique(label[triangles[:, 0]]):
         own = triangles[label[triangles[:, 0]] == piece]
@@ -92,9 +87,9 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     size_mm: element size deep inside (mm). surface_size_mm: boundary triangle size (mm).
     smoothing_mm: Gaussian sigma of each mask's level set (``masks.lung_level_set``, volume kept),
     whose zero set is contoured at the surface size (``surfaces.level_set_surface``);
-    ``meshing.mesher_sizes`` defaults it to surface_size_mm. Less keeps thinner wedges, whose tets the fine steps fold: on COPD 1 (with a
-    blurred-mask surface) sigma = 1.5 mm made springs stop at the coarse fit, HD 10.5 %, where
-    3 mm reached 8.3 %.
+    ``meshing.mesher_sizes`` defaults it to surface_size_mm. Less keeps thinner wedges, whose
+    tets the fine steps fold: on COPD 1 (with a blurred-mask surface) sigma = 1.5 mm made springs
+    stop at the coarse fit, HD 10.5 %, where 3 mm reached 8.3 %.
     Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes.
     Raises InputError when gmsh is missing or a surface cannot be meshed.
     """

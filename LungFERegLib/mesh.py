@@ -70,9 +70,11 @@ def boundary_facets(tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def node_components(n_nodes: int, tets: np.ndarray) -> tuple[int, np.ndarray]:
-    """Connected components of the mesh graph. Returns (count, label per node (n,))."""
-    rows = np.repeat(tets, 4, axis=1).ravel()
-    cols = np.tile(tets, (1, 4)).ravel()
+    """Connected components of the mesh graph: nodes joined through cells (tets (m, 4), or any
+    (m, k) cells, e.g. triangles). Returns (count, label per node (n,))."""
+    k = tets.shape[1]
+    rows = np.repeat(tets, k, axis=1).ravel()
+    cols = np.tile(tets, (1, k)).ravel()
     graph = sp.coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n_nodes, n_nodes))
     return connected_components(graph, directed=False)
 
