@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 from conftest import grid_around, rotation
+from test_meshing import CENTRE, boundary_is_closed_manifold, ellipsoid_mask
 
 from LungFERegLib import masks, meshing
 from LungFERegLib.distance import mesh_hausdorff_floor
@@ -23,13 +24,6 @@ def _gmsh_or_skip():
 
 
 OBLIQUE = tuple(rotation([1, -2, 0.5], 35.0).ravel())
-CENTRE = np.array([3.31, -5.17, 7.73])
-
-
-def ellipsoid(semi_axes, spacing, direction):
-    g = grid_around(CENTRE, 1.2 * max(semi_axes) + 4 * max(spacing), spacing, direction)
-    x = (g.voxel_centres_lps() - CENTRE) / np.asarray(semi_axes)
-    return np.einsum("...i,...i->...", x, x) < 1.0, g
 
 
 def edge_lengths(points, tets):
@@ -42,14 +36,14 @@ def test_graded_mesh_of_an_oblique_anisotropic_ellipsoid():
     elements at the surface and large ones inside."""
     _gmsh_or_skip()
     axes = np.array([18.0, 14.0, 11.0])
-    mask, g = ellipsoid(axes, (0.8, 1.1, 1.6), OBLIQUE)
+    mask, g = ellipsoid_mask(axes, (0.8, 1.1, 1.6), OBLIQUE)
     mesh = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     assert (volumes > 0).all()
     assert volumes.sum() == pytest.approx(4 / 3 * np.pi * axes.prod(), rel=0.015)
+    assert boundary_is_closed_manifold(mesh.tets)
     facets, _ = boundary_facets(mesh.tets)
-    edges = np.sort(facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-    assert (np.unique(edges, axis=0, return_counts=True)[1] == 2).all()  # closed 2-manifold
+    edges = np.unique(np.sort(facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1), axis=0)
     surface = np.unique(facets)
     radial = np.linalg.norm((mesh.points[surface] - CENTRE) / axes, axis=1)  # 1 on the ellipsoid
     assert np.abs(radial - 1).max() * axes.min() < 0.6  # mm, about the voxel size
@@ -100,7 +94,7 @@ def test_graded_mesh_holds_a_fin_the_lattice_cannot():
 
 
 def test_graded_mesher_input_errors(monkeypatch):
-    mask, g = ellipsoid((8.0, 8.0, 8.0), (1.0, 1.0, 1.0), OBLIQUE)
+    mask, g = ellipsoid_mask((8.0, 8.0, 8.0), (1.0, 1.0, 1.0), OBLIQUE)
     with pytest.raises(InputError, match="unknown mesher"):
         meshing.mesh_mask(mask, g, size_mm=3.0, mesher="tetgen")
     with pytest.raises(InputError, match="--mesher gmsh"):
