@@ -509,18 +509,23 @@ def default_mesh_size(mask: np.ndarray, geometry: ImageGeometry, target_tets: in
     return float(max(h, min(geometry.spacing)))
 
 
+def check_mesher(mesher: str, surface_size_mm: float | None = None) -> None:
+    """Raise InputError for an unknown mesher or a surface mesh size without the graded mesher."""
+    if mesher not in MESHERS:
+        raise InputError(f"unknown mesher {mesher!r}; choose {' or '.join(MESHERS)}")
+    if surface_size_mm is not None and mesher != "gmsh":
+        raise InputError("a surface mesh size (--surface-mesh-size) needs the graded mesher: choose the gmsh "
+                         "mesher (--mesher gmsh) or leave the surface size unset")
+
+
 def mesher_sizes(mesher: str, size_mm: float, surface_size_mm: float | None = None,
                  smoothing_mm: float | None = None) -> tuple[float | None, float]:
     """The sizes ``mesh_mask`` uses for mesh size h = ``size_mm`` (mm): (boundary triangle size,
     None with stuffing; Gaussian sigma of the level set). Defaults: stuffing sigma = h / 2; gmsh
-    boundary GRADED_SURFACE_FRACTION * h and sigma = that boundary size. Raises InputError for
-    an unknown mesher or a surface size without the graded mesher."""
-    if mesher not in MESHERS:
-        raise InputError(f"unknown mesher {mesher!r}; choose {' or '.join(MESHERS)}")
+    boundary GRADED_SURFACE_FRACTION * h and sigma = that boundary size. Raises InputError as
+    ``check_mesher`` does."""
+    check_mesher(mesher, surface_size_mm)
     if mesher != "gmsh":
-        if surface_size_mm is not None:
-            raise InputError("a surface mesh size needs the graded mesher: add mesher 'gmsh' (--mesher gmsh) "
-                             "or drop it")
         return None, (0.5 * float(size_mm) if smoothing_mm is None else float(smoothing_mm))
     surface = GRADED_SURFACE_FRACTION * float(size_mm) if surface_size_mm is None else float(surface_size_mm)
     return surface, (surface if smoothing_mm is None else float(smoothing_mm))

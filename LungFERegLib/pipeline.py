@@ -94,14 +94,10 @@ class RegistrationOptions:
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
             raise InputError(f"mesh size must be positive (got {self.mesh_size_mm} mm)")
-        if self.mesher not in meshing.MESHERS:
-            raise InputError(f"unknown mesher {self.mesher!r}; choose {' or '.join(meshing.MESHERS)}")
-        if self.surface_mesh_size_mm is not None:
-            if self.mesher != "gmsh":
-                raise InputError("a surface mesh size (--surface-mesh-size) sets the graded mesher's boundary size: "
-                                 "choose the gmsh mesher (--mesher gmsh) or leave the surface size unset")
-            if not (np.isfinite(self.surface_mesh_size_mm) and self.surface_mesh_size_mm > 0):
-                raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
+        meshing.check_mesher(self.mesher, self.surface_mesh_size_mm)
+        if self.surface_mesh_size_mm is not None and not (np.isfinite(self.surface_mesh_size_mm)
+                                                          and self.surface_mesh_size_mm > 0):
+            raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
             raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
