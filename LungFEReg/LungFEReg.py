@@ -116,6 +116,7 @@ class FineMethod(enum.Enum):
     PRESSURE_FIELD = "pressure-field"
     IMAGE = "image"
     SPRINGS = "springs"
+    HYPERELASTIC = "hyperelastic"
     DISPLACEMENT = "displacement"
     NONE = "none"
 

@@ -465,22 +465,71 @@ def fine_displacement(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: Sur
     return FitResult(u, {}, iterations, history[-1], history, {"smoothing_mm": smoothing_mm})
 
 
+@dataclass(frozen=True)
+class SpringPlanes:
+    """Point-to-plane springs: spring c pulls mesh node ``nodes[c]`` towards the plane
+    n_c . x = offset_c (unit normals (c, 3), offsets (c,) mm, LPS) with stiffness ``weights[c]``
+    (mN/mm); energy sum_c weights_c / 2 (n_c . x - offset_c)^2 (uJ) at the deformed positions x."""
+
+    nodes: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    weights: np.ndarray
+
+    def energy(self, points: np.ndarray) -> float:
+        """Spring energy (uJ) at deformed node positions (n, 3) LPS mm."""
+        gap = np.einsum("ij,ij->i", self.normals, points[self.nodes]) - self.offsets
+        return float(0.5 * np.sum(self.weights * gap**2))
+
+    def gradient(self, points: np.ndarray) -> np.ndarray:
+        """d energy / d x (3n,) mN, interleaved, at deformed node positions (n, 3)."""
+        gap = np.einsum("ij,ij->i", self.normals, points[self.nodes]) - self.offsets
+        return _sum_by_node(self.nodes, (self.weights * gap)[:, None] * self.normals, len(points)).ravel()
+
+    def hessian(self, n_nodes: int) -> sp.csr_matrix:
+        """d^2 energy / d x^2 (3n, 3n) mN/mm: sum_c weights_c n_c n_c' on the node blocks."""
+        blocks = self.weights[:, None, None] * self.normals[:, :, None] * self.normals[:, None, :]
+        dofs = 3 * self.nodes[:, None] + np.arange(3)
+        rows = np.repeat(dofs[:, :, None], 3, axis=2)
+        return sp.csr_matrix((blocks.ravel(), (rows.ravel(), np.swapaxes(rows, 1, 2).ravel())),
+                             shape=(3 * n_nodes, 3 * n_nodes))
+
+
+def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree,
+                  forward_weights: np.ndarray, backward_weights: np.ndarray | None = None,
+                  fixed_positions: np.ndarray | None = None) -> SpringPlanes:
+    """The springs of the current correspondences, surface positions (b, 3) LPS mm of ``surf``:
+    forward, each surface node to the tangent plane of its nearest EI vertex (weights (b,) mN/mm);
+    with ``backward_weights`` (p,) also backward, each EI vertex's tangent plane pulling the surface
+    node nearest to it. Forward springs alone let the EE surface slide along the EI surface but
+    never reach into EI parts that no EE node is near (a recess the EE lung does not fill yet);
+    backward springs pull a node into each of them. EI vertices nearer to one of the fixed
+    boundary nodes (``fixed_positions`` (f, 3) LPS mm) than to any surface node pull nothing: they
+    belong to the hilum, which must not drag its free neighbours onto itself."""
+    _, nearest = tree.query(positions)
+    normals, points, nodes, weights = target.normals[nearest], target.points[nearest], surf.nodes, forward_weights
+    if backward_weights is not None:
+        fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
+        _, pulled = cKDTree(np.vstack([positions, fixed])).query(target.points)
+        free = pulled < len(positions)
+        normals = np.vstack([normals, target.normals[free]])
+        points = np.vstack([points, target.points[free]])
+        nodes = np.concatenate([nodes, surf.nodes[pulled[free]]])
+        weights = np.concatenate([weights, np.asarray(backward_weights, dtype=float)[free]])
+    return SpringPlanes(nodes, normals, np.einsum("ij,ij->i", normals, points), np.asarray(weights, dtype=float))
+
+
 def surface_spring_system(displacement: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree,
                           n_nodes: int, spring: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
     """Point-to-plane springs at the current displacement (n, 3): the quadratic
     sum_s k_s (n_s . (X_s + u_s - q_s))^2 / 2 = u' S u / 2 - r' u + const, with q_s, n_s the nearest
     EI tangent plane. spring: (b,) stiffness per surface node (default: area share A_s / A).
     Returns (S (3n, 3n), r (3n,))."""
-    goal, normals = _closest_on_planes(surf.reference + displacement[surf.nodes], target, tree)
     k = surf.areas / surf.areas.sum() if spring is None else spring
-    blocks = k[:, None, None] * normals[:, :, None] * normals[:, None, :]
-    dofs = 3 * surf.nodes[:, None] + np.arange(3)
-    rows = np.repeat(dofs[:, :, None], 3, axis=2)
-    matrix = sp.csr_matrix((blocks.ravel(), (rows.ravel(), np.swapaxes(rows, 1, 2).ravel())),
-                           shape=(3 * n_nodes, 3 * n_nodes))
-    rhs = np.zeros(3 * n_nodes)
-    rhs[dofs.ravel()] = (k[:, None] * normals * np.einsum("ij,ij->i", normals, goal - surf.reference)[:, None]).ravel()
-    return matrix, rhs
+    planes = spring_planes(surf.reference + displacement[surf.nodes], surf, target, tree, k)
+    reference = np.zeros((n_nodes, 3))
+    reference[surf.nodes] = surf.reference
+    return planes.hessian(n_nodes), -planes.gradient(reference)
 
 
 def surface_plane_rms(displacement: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree) -> float:
@@ -516,3 +565,76 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
         u = trial
         history.append(surface_plane_rms(u, surf, target, tree))
     return FitResult(u, {}, len(history) - 1, history[-1], history, {"spring_kPa_per_mm": stiffness})
+
+
+def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNodes, target: TargetSurface,
+                      coarse: FitResult, coarse_load: np.ndarray, E: float | np.ndarray, nu: float,
+                      stiffness_kpa_per_mm: float, iterations: int = 10, forward_iterations: int = 4,
+                      method: str = "auto", progress: Progress | None = None) -> FitResult:
+    """Sliding springs on the compressible neo-Hookean model: minimise
+
+        Pi(u) = W(u) - f'u + sum_c k_c / 2 (n_c . (X_c + u_c) - d_c)^2
+
+    with W the neo-Hookean stored energy (``mechanics.neo_hookean_energy``; E kPa, scalar or per
+    tet, nu), f the coarse load (3n,) mN and the springs of ``spring_planes`` (k = stiffness *
+    vertex area): forward only for the first ``forward_iterations``, then both ways, so that the
+    surface first settles along the EI surface and then reaches into the EI parts no EE node is near
+    (the tips of the costophrenic recesses), where the forward springs leave the Hausdorff distance.
+
+    Each iteration re-finds the correspondences and takes one Newton step: the tangent projected
+    element by element onto its positive semi-definite part (``neo_hookean_tangent(project=True)``)
+    plus the spring Hessian, then a backtracking line search on Pi. W is infinite for an inverted
+    element, so every accepted state has all J > 0: unlike the linear springs, which fold the
+    mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
+    coarse displacement (0 unless shifted). Displacements (n, 3) LPS mm.
+    """
+    mechanics.check_material(E, nu, mesh.n_tets)
+    lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
+    volumes = tet_signed_volumes(mesh.points, mesh.tets)
+    gradients = mechanics.element_gradient_operators(mesh)
+    fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
+    tree = target.tree
+    load = np.asarray(coarse_load, dtype=float).ravel()
+    u = coarse.displacement.copy()
+    history = [coarse.rms_residual_mm]
+    steps: list[float] = []
+    solver = None
+
+    def total_energy(v: np.ndarray, planes: SpringPlanes) -> float:
+        F = mechanics.displacement_gradient(mesh, v, gradients) + np.eye(3)
+        return mechanics.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel() + planes.energy(mesh.points + v)
+
+    for iteration in range(iterations):
+        x = mesh.points + u
+        backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
+        planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
+                               fixed_positions=x[regions.fixed_nodes])
+        F = mechanics.displacement_gradient(mesh, u, gradients) + np.eye(3)
+        F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
+        gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
+                    + planes.gradient(x))
+        hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True)
+                   + planes.hessian(mesh.n_nodes))
+        if solver is not None and solver.backend == "pardiso":
+            solver.refactor(hessian)  # same sparsity: PARDISO keeps its analysis
+        else:
+            solver = mechanics.make_solver(hessian, fixed_dofs, method=method, points=mesh.points)
+        du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
+        current, step = total_energy(u, planes), 1.0
+        while total_energy(u + step * du, planes) > current:  # inf (an inverted element) is rejected too
+            step *= 0.5
+            if step < 1e-3:
+                step = 0.0
+                break
+        u = u + step * du
+        steps.append(step)
+        history.append(surface_plane_rms(u, surf, target, tree))
+        if progress is not None:
+            progress((iteration + 1) / iterations, f"hyperelastic iteration {iteration + 1}: rms {history[-1]:.3f} mm")
+        log.info("hyperelastic iteration %d (%s springs): step %.3g, rms %.3f mm", iteration + 1,
+                 "forward" if backward is None else "two-way", step, history[-1])
+        if step == 0.0 and backward is not None:
+            break  # no descent along the Newton direction: the correspondences no longer change
+    return FitResult(u, {}, len(steps), history[-1], history,
+                     {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
+                      "line_search_steps": steps})

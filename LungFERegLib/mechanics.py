@@ -766,8 +766,41 @@ def _tet_dofs(tets: np.ndarray) -> np.ndarray:
     return (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12)
 
 
+def neo_hookean_energy(F: np.ndarray, lam: np.ndarray, mu: np.ndarray, volumes: np.ndarray) -> float:
+    """Stored energy sum_e V_e psi(F_e) (kPa mm^3 = uJ) of the compressible neo-Hookean material
+    psi = mu/2 (tr F'F - 3) - mu ln J + lam/2 ln^2 J; F (m, 3, 3), lam, mu (kPa) and reference
+    volumes (mm^3) (m,). Infinite when any element is inverted (J <= 0), which is what a line
+    search needs to keep every element the right way out."""
+    J = determinant(F)
+    if np.any(J <= 0):
+        return np.inf
+    ln_J = np.log(J)
+    psi = 0.5 * mu * (np.einsum("mij,mij->m", F, F) - 3.0) - mu * ln_J + 0.5 * lam * ln_J**2
+    return float(np.sum(volumes * psi))
+
+
+def neo_hookean_forces(mesh: TetMesh, gradients: np.ndarray, F: np.ndarray, F_inv: np.ndarray, ln_J: np.ndarray,
+                       lam: np.ndarray, mu: np.ndarray, volumes: np.ndarray) -> np.ndarray:
+    """Internal nodal forces (3n,) mN, interleaved: the derivative of ``neo_hookean_energy`` with
+    respect to the nodal displacements, f[a i] = V P_ij G_a,j with the first Piola-Kirchhoff
+    stress P = mu F + (lam ln J - mu) F^-T, in closed form for P1 tets (the residual form of
+    ``solve_neo_hookean`` without scikit-fem's quadrature machinery). gradients (m, 4, 3) 1/mm;
+    F, F_inv (m, 3, 3); ln_J, lam, mu, reference volumes (m,)."""
+    P = mu[:, None, None] * F + (lam * ln_J - mu)[:, None, None] * np.swapaxes(F_inv, 1, 2)
+    local = volumes[:, None, None] * np.einsum("mij,maj->mai", P, gradients)  # (m, 4, 3)
+    return np.bincount(_tet_dofs(mesh.tets).ravel(), local.ravel(), minlength=3 * mesh.n_nodes)
+
+
+def _psd_part(blocks: np.ndarray) -> np.ndarray:
+    """The nearest positive semi-definite matrices (k, d, d) of symmetric blocks: negative
+    eigenvalues set to zero."""
+    eigenvalues, vectors = np.linalg.eigh(blocks)
+    return np.einsum("mij,mj,mkj->mik", vectors, np.maximum(eigenvalues, 0.0), vectors)
+
+
 def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray, ln_J: np.ndarray,
-                        lam: np.ndarray, mu: np.ndarray, chunk_size: int = ASSEMBLY_CHUNK) -> sp.csr_matrix:
+                        lam: np.ndarray, mu: np.ndarray, chunk_size: int = ASSEMBLY_CHUNK,
+                        project: bool = False) -> sp.csr_matrix:
     """Consistent tangent (3n, 3n) of the neo-Hookean residual, in closed form for P1 tets.
 
     With one integration point per tet (F constant), the derivative of P : grad v in the direction
@@ -777,6 +810,9 @@ def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray,
     F_inv (m, 3, 3), ln_J, lam, mu (m,) per tet. Chunked and group-summed like ``_assemble``;
     4x faster than the same form evaluated by scikit-fem's form language (48 k tets: 0.50 instead
     of 2.15 s per assembly), which the tests use as the oracle.
+    project: replace each element's 12 x 12 matrix by its positive semi-definite part (projected
+    Newton, Teran et al. 2005): far from the reference the neo-Hookean energy is not convex and its
+    tangent can be indefinite, where a Cholesky factor fails and a Newton step need not descend.
     """
     volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
     n_dofs = 3 * mesh.n_nodes
@@ -791,6 +827,8 @@ def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray,
             ke = (v * mu[idx])[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] * eye
             ke += (v * (mu[idx] - lam[idx] * ln_J[idx]))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
             ke += (v * lam[idx])[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+            if project:
+                ke = _psd_part(ke.reshape(-1, 12, 12))
             dofs = _tet_dofs(mesh.tets[idx])
             rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
             cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()

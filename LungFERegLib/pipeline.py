@@ -34,7 +34,10 @@ ProgressCallback = Callable[[float, str], None]
 #: on the phantoms' interior (benchmarks/results/fine_methods.md), and on the real COPD cases the
 #: pressure field gives the lowest landmark error and never inverts elements, where springs fit the
 #: surface closer but invert elements on copd2 (benchmarks/results/validate_real.md).
-FINE_METHODS = ("auto", "none", "displacement", "springs", "pressure-field", "image")
+#: "hyperelastic": two-way sliding springs on the neo-Hookean model (fitting.fine_hyperelastic),
+#: which follow the EI surface into recesses without inverting an element; its interior is that
+#: model's equilibrium, so it always reports the neo-Hookean stress (--material is not read).
+FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image")
 #: "fixed": the airways/hilum region has u = 0 (the paper's). "translate": each lung, its hilum
 #: with it, may also translate rigidly, fitted with the loads (fitting.translation_modes); for scans
 #: whose airways are not at the same place, e.g. per-phase pre-aligned data sets.
@@ -277,6 +280,10 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     if method == "springs":
         return fitting.fine_springs(stiffness, mesh, boundary, surf, target, coarse, coarse_load,
                                     stiffness_kpa_per_mm=E / size, method=options.solver)
+    if method == "hyperelastic":
+        return fitting.fine_hyperelastic(mesh, boundary, surf, target, coarse, coarse_load, stiffness_E,
+                                         options.poisson_ratio, stiffness_kpa_per_mm=E / size,
+                                         method=options.solver, progress=progress)
     if method == "displacement":
         return fitting.fine_displacement(stiffness, mesh, boundary, surf, target, coarse,
                                          smoothing_mm=2.0 * size, method=options.solver)
@@ -487,6 +494,9 @@ def register(
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     if options.fine == "auto":
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else "pressure-field")
+    if options.fine == "hyperelastic" and options.material != "neo-hookean":
+        log.info("the hyperelastic fine step fits the neo-Hookean model, so its stress is reported")
+        options = replace(options, material="neo-hookean")
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
@@ -565,6 +575,8 @@ def register(
                              "neo-hookean: use --material linear, or --fine pressure-field or a larger --mesh-size")
         if options.fine == "image":
             material_info = {"interior": "the image step's displacement, kept; the stress is evaluated on it"}
+        elif options.fine == "hyperelastic":
+            material_info = {"interior": "the hyperelastic fit's neo-Hookean equilibrium"}
         else:
             u, gradient, element_strain, material_info = _neo_hookean_interior(
                 mesh, u, facets, element_E, nu, options, stages.sub)

@@ -459,6 +459,62 @@ def test_closed_form_neo_hookean_tangent_matches_the_form_and_the_residual_deriv
     np.testing.assert_allclose(K @ direction, difference, rtol=0, atol=1e-6 * np.abs(difference).max())
 
 
+def test_neo_hookean_forces_are_the_energy_gradient_and_the_residual_form():
+    """The closed-form internal forces equal scikit-fem's residual form and the central-difference
+    gradient of the stored energy, on an oblique jittered mesh with a random deformation and
+    per-tet moduli; the energy is zero undeformed and infinite once an element inverts."""
+    mesh = transformed(box_mesh((3, 3, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    m, n = mesh.n_tets, 3 * mesh.n_nodes
+    rng = np.random.default_rng(5)
+    lam, mu = M.lame_parameters(rng.uniform(0.5, 5.0, m), 0.3)
+    gradients = M.element_gradient_operators(mesh)
+    volumes = tet_signed_volumes(mesh.points, mesh.tets)
+    u = 0.08 * rng.normal(size=n)
+
+    def energy(v):
+        return M.neo_hookean_energy(M.displacement_gradient(mesh, v, gradients) + np.eye(3), lam, mu, volumes)
+
+    F = M.displacement_gradient(mesh, u, gradients) + np.eye(3)
+    F_inv, ln_J = np.linalg.inv(F), np.log(M.determinant(F))
+    forces = M.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes)
+    fields = {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(F_inv, 0, -1), "lnJ": ln_J}
+    oracle = M._assemble(mesh, M._neo_hookean_residual_form(), fields)
+    np.testing.assert_allclose(forces, oracle, rtol=0, atol=1e-12 * np.abs(oracle).max())
+    direction, h = rng.normal(size=n), 1e-6
+    slope = (energy(u + h * direction) - energy(u - h * direction)) / (2 * h)
+    assert abs(slope - forces @ direction) <= 1e-6 * abs(slope)
+    assert energy(np.zeros(n)) == 0.0
+    flip = np.zeros((mesh.n_nodes, 3))
+    flip[:, 0] = -2.0 * mesh.points[:, 0]  # x -> -x: every element inside out
+    assert energy(flip.ravel()) == np.inf
+
+
+def test_projected_neo_hookean_tangent_is_positive_semidefinite_and_exact_where_convex():
+    """Compressed to J = 1/8 the neo-Hookean tangent is indefinite (the energy is not convex far
+    from the reference state); the projected one is positive semi-definite there and differs from it by a positive semi-definite part (each
+    element's negative eigenvalues removed), and it equals the exact tangent in the reference
+    state, where every element's matrix is the linear stiffness."""
+    mesh = transformed(box_mesh((2, 2, 2), (1.0, 1.2, 0.9), jitter=0.2), OBLIQUE)
+    m = mesh.n_tets
+    lam, mu = (np.full(m, value) for value in M.lame_parameters(1.0, 0.3))
+    gradients = M.element_gradient_operators(mesh)
+
+    def tangents(u, project):
+        F = M.displacement_gradient(mesh, u, gradients) + np.eye(3)
+        return M.neo_hookean_tangent(mesh, gradients, np.linalg.inv(F), np.log(M.determinant(F)), lam, mu,
+                                     project=project).toarray()
+
+    compressed = (-0.5 * mesh.points).ravel()  # F = I / 2
+    exact, projected = tangents(compressed, False), tangents(compressed, True)
+    scale = np.abs(exact).max()
+    assert np.linalg.eigvalsh(exact).min() < -1e-3 * scale
+    assert np.linalg.eigvalsh(projected).min() >= -1e-10 * scale
+    np.testing.assert_allclose(projected, projected.T, atol=1e-12 * scale)
+    assert np.linalg.eigvalsh(projected - exact).min() >= -1e-10 * scale  # only negative parts removed
+    undeformed = np.zeros(3 * mesh.n_nodes)
+    np.testing.assert_allclose(tangents(undeformed, True), tangents(undeformed, False), atol=1e-12 * scale)
+
+
 def test_neo_hookean_ramps_the_fixed_dofs_from_the_initial_state(monkeypatch):
     """With initial != prescribed and three steps, the fixed dofs go from the initial values to
     the prescribed ones in equal thirds (not from zero), and end on the prescribed values."""

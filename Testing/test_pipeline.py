@@ -147,11 +147,11 @@ def test_coarse_fit_converges_under_mesh_refinement(runs):
     assert np.linalg.norm(a - b) <= 0.1 * np.linalg.norm(a), (loads_coarse, loads_fine)
 
 
-@pytest.mark.parametrize("fine", ["displacement", "springs", "pressure-field"])
+@pytest.mark.parametrize("fine", ["displacement", "springs", "hyperelastic", "pressure-field"])
 def test_every_fine_step_closes_the_gap_left_by_the_coarse_fit(runs, fine):
     """Each fine step starts from the coarse solution and must bring the surface closer to the EI
     surface without inverting elements (measured mean distance: coarse 0.67 mm; displacement 0.32,
-    springs 0.23, pressure-field 0.22 mm)."""
+    springs 0.24, hyperelastic 0.09, pressure-field 0.22 mm)."""
     coarse, refined = runs("lps", fine="none"), runs("lps", fine=fine)
     assert refined.summary["mesh"]["inverted_elements"] == 0
     assert refined.summary["loads"]["coarse"] == coarse.summary["loads"]["coarse"]  # same coarse step

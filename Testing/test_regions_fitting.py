@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import skfem
 
-from LungFERegLib import fitting, mechanics, regions
+from LungFERegLib import distance, fitting, mechanics, regions, surfaces
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, boundary_facets, tet_signed_volumes
 
@@ -305,11 +305,11 @@ def test_fit_recovers_loads_and_a_shift_of_each_lung():
     assert field.rms_residual_mm <= 1.05 * shifted.rms_residual_mm
 
 
-@pytest.mark.parametrize("step", ["springs", "displacement"])
+@pytest.mark.parametrize("step", ["springs", "hyperelastic", "displacement"])
 def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case, step):
     """The EI lung is the EE lung translated. Starting from that translation (the coarse fit with
-    shifts), springs and the prescribed-displacement step must keep the hilum there, and, since
-    nothing is left to fit, leave the lung rigid: no strain."""
+    shifts), the springs, the hyperelastic and the prescribed-displacement steps must keep the
+    hilum there, and, since nothing is left to fit, leave the lung rigid: no strain."""
     mesh, facets, labelled, _, _ = fitted_case
     t = np.array([2.0, -1.0, 3.0])
     nodes = np.unique(facets)
@@ -321,9 +321,72 @@ def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case
     if step == "springs":
         result = fitting.fine_springs(stiffness, mesh, labelled, surf, target, coarse, np.zeros(3 * mesh.n_nodes),
                                       stiffness_kpa_per_mm=1.0 / 3.0)
+    elif step == "hyperelastic":
+        result = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, np.zeros(3 * mesh.n_nodes), 1.0, 0.3,
+                                           stiffness_kpa_per_mm=1.0 / 3.0)
     else:
         result = fitting.fine_displacement(stiffness, mesh, labelled, surf, target, coarse, smoothing_mm=6.0)
     np.testing.assert_allclose(result.displacement[labelled.fixed_nodes], np.broadcast_to(t, (len(labelled.fixed_nodes), 3)),
                                atol=1e-9)
     gradient = mechanics.displacement_gradient(mesh, result.displacement)
     assert np.abs(gradient).max() < 0.02
+
+
+def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_system(fitted_case):
+    """The springs' gradient is their energy's derivative (central differences) and the Hessian is
+    exact (the energy is quadratic for fixed correspondences), with and without backward springs;
+    EI points nearest to a fixed node get no backward spring; ``surface_spring_system`` is the same
+    forward quadratic in the displacement."""
+    mesh, facets, labelled, _, _ = fitted_case
+    nodes = np.unique(facets)
+    target = fitting.target_surface(1.1 * mesh.points[nodes], np.searchsorted(nodes, facets), max_edge_mm=3.0)
+    surf = fitting.surface_nodes(mesh, labelled)
+    rng = np.random.default_rng(4)
+    u = 0.5 * rng.normal(size=mesh.points.shape)
+    x = mesh.points + u
+    forward = 0.3 * surf.areas
+    for backward in (None, 0.2 * target.areas):
+        planes = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, backward)
+        assert len(planes.nodes) == len(surf.nodes) + (0 if backward is None else len(target.points))
+        direction, h = rng.normal(size=x.shape), 1e-5
+        slope = (planes.energy(x + h * direction) - planes.energy(x - h * direction)) / (2 * h)
+        gradient = planes.gradient(x)
+        assert abs(slope - gradient @ direction.ravel()) <= 1e-6 * abs(slope)
+        np.testing.assert_allclose(planes.hessian(mesh.n_nodes) @ direction.ravel(),
+                                   planes.gradient(x + direction) - gradient, atol=1e-9 * np.abs(gradient).max())
+    hilum = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
+                                  fixed_positions=x[labelled.fixed_nodes])
+    assert len(surf.nodes) < len(hilum.nodes) < len(planes.nodes)  # EI points by the hilum pull nothing
+    S, r = fitting.surface_spring_system(u, surf, target, target.tree, mesh.n_nodes, spring=forward)
+    planes = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward)
+    np.testing.assert_allclose(S @ u.ravel() - r, planes.gradient(x), atol=1e-9 * np.abs(r).max())
+
+
+def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_case):
+    """The EI surface is the EE ellipsoid inflated by 10 % with a narrow 12 mm bump at its base
+    (a recess the EE lung does not fill). The forward springs slide past the bump; the two-way
+    hyperelastic springs reach into it, fit the whole surface closer and invert no element
+    (measured: bump-side node-set distance 10.1 coarse, 7.7 springs, 4.2 mm hyperelastic; RMS
+    residual 0.35 and 0.14 mm)."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    nodes = np.unique(facets)
+    triangles = np.searchsorted(nodes, facets)
+    points = mesh.points[nodes]
+    normals = surfaces.vertex_normals(points, triangles)
+    bump = 12.0 * np.exp(-np.sum((points - [0.0, 0.0, -25.0]) ** 2, axis=1) / (2 * 5.0**2))
+    target = fitting.target_surface(1.1 * points + bump[:, None] * normals, triangles, max_edge_mm=1.0)
+    surf = fitting.surface_nodes(mesh, labelled)
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
+    load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+    stiffness = mechanics.assemble_stiffness(mesh, 1.0, 0.3)
+    springs = fitting.fine_springs(stiffness, mesh, labelled, surf, target, coarse, load, stiffness_kpa_per_mm=1 / 3)
+    hyper = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
+
+    def unreached(result):  # the farthest EI point from the predicted boundary nodes, mm
+        return distance.directed_distances(target.points, mesh.points[nodes] + result.displacement[nodes]).max()
+
+    assert unreached(hyper) < 0.65 * unreached(springs) < 0.65 * unreached(coarse)
+    assert hyper.rms_residual_mm < 0.6 * springs.rms_residual_mm
+    assert fitting.inverted_elements(mesh, hyper.displacement) == 0
+    assert hyper.history[-1] < hyper.history[0] and hyper.info["line_search_steps"][0] > 0
+    np.testing.assert_array_equal(hyper.displacement[labelled.fixed_nodes], 0.0)
