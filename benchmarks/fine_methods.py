@@ -72,7 +72,7 @@ import machine_info  # noqa: E402
 log = logging.getLogger("fine_methods")
 
 DEFAULT_CASES = ((0, "lps"), (1, "lps"), (2, "lps"), (0, "oblique"))
-DEFAULT_METHODS = ("none", "displacement", "springs", "pressure-field", "image")
+DEFAULT_METHODS = ("none", "displacement", "springs", "hyperelastic", "pressure-field", "image")
 ORACLE, FLOOR = "ORACLE (true surface u, FE interior)", "FLOOR (P1 interpolation of truth)"
 #: Issue 4 targets (all methods) and issue 8 targets (the image step). "voxel" = largest spacing.
 TARGETS_4 = {"hausdorff_percent": 3.0, "hd95_voxels": 1.0, "abs_mean_ezz_error": 0.02, "r_ezz": 0.6,

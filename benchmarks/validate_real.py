@@ -13,7 +13,7 @@ SimpleITK B-spline registration and, when its binaries exist, NiftyReg ``reg_f3d
 checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
-[--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,none]
+[--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,hyperelastic+shift,none]
 [--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh] [--no-niftyreg]
 [--reuse] [--report PATH.md]``. Expensive results are cached in --out and reused with --reuse.
 Writes benchmarks/results/validate_real.md and .json (``--report``: elsewhere; the graded-mesh
@@ -621,10 +621,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="working folder for the run outputs and cached baselines")
     parser.add_argument("--cases", default="n25,copd1,copd2,copd3", help="comma-separated subset of "
                         + ",".join(CASES))
-    parser.add_argument("--fine", default="pressure-field,pressure-field+shift,springs,none",
+    parser.add_argument("--fine", default="pressure-field,pressure-field+shift,springs,hyperelastic+shift,none",
                         help="comma-separated fine methods, '+shift' appended for --hilum translate (default "
-                             "pressure-field,pressure-field+shift,springs,none; pressure-field is the masks-only "
-                             "library default)")
+                             "pressure-field,pressure-field+shift,springs,hyperelastic+shift,none; pressure-field "
+                             "is the masks-only library default)")
     parser.add_argument("--fine-mesh-tets", type=int, default=None,
                         help="also run the first fine method with a mesh of about this many tets")
     parser.add_argument("--fine-mesh-cases", default="copd1", help="cases for --fine-mesh-tets")
