@@ -794,6 +794,8 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.test_LungFERegParameterNodeStiffnessMaterial()
         self.setUp()
         self.test_LungFERegParameterNodeGradedMesher()
+        self.setUp()
+        self.test_LungFERegParameterNodeHyperelastic()
 
     def _ensureDependencies(self):
         # pip_ensure skips installing under --testing, so the test installs explicitly.
@@ -936,6 +938,27 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         edges = result.ee_mesh.points[result.facets] - result.ee_mesh.points[np.roll(result.facets, 1, axis=1)]
         self.assertLess(float(np.median(np.linalg.norm(edges, axis=2))), 2.0)
         self.delayDisplay("Graded mesher test passed")
+
+    def test_LungFERegParameterNodeHyperelastic(self):
+        """The hyperelastic fine step from the parameter node: it fits the surface closer than the
+        coarse fit, inverts no element and reports the neo-Hookean stress."""
+        self.delayDisplay("Hyperelastic fine step from the parameter node")
+        self._ensureDependencies()
+        logic = LungFERegLogic()
+        inputs = logic.loadPhantom()
+        p = logic.getParameterNode()
+        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
+        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
+        p.referenceVolume = inputs["ee_ct"]
+        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.HYPERELASTIC, False
+        p.createModels = p.createTransform = False
+        summary = logic.processParameterNode(p)["result"].summary
+        self.assertEqual(summary["options"]["fine"], "hyperelastic")
+        self.assertEqual(summary["options"]["material"], "neo-hookean")
+        self.assertEqual(summary["mesh"]["inverted_elements"], 0)
+        self.assertLess(summary["loads"]["fine_rms_residual_mm"], 0.5 * summary["loads"]["coarse_rms_residual_mm"])
+        self.delayDisplay("Hyperelastic test passed")
 
     def test_LungFERegCancel(self):
         self.delayDisplay("Checking cancel")

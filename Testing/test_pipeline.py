@@ -497,6 +497,19 @@ def test_neo_hookean_material_keeps_the_fitted_surface_and_relaxes_the_interior(
         RegistrationOptions(material="mooney").validated()
 
 
+def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs):
+    """--fine hyperelastic: the displacement is the neo-Hookean fit's own equilibrium (no interior
+    re-solve), the stress is that model's Cauchy stress of it, and the summary says so."""
+    result = runs("lps", fine="hyperelastic")
+    options = result.summary["options"]
+    assert options["material"] == "neo-hookean" and "neo-Hookean equilibrium" in options["material_info"]["interior"]
+    gradient = mechanics.displacement_gradient(result.ee_mesh, result.displacement)
+    expected = mechanics.neo_hookean_stress(gradient, 1.0, 0.3)
+    np.testing.assert_allclose(result.element_strain["von_mises"], expected["von_mises"], rtol=1e-12)
+    steps = result.summary["loads"]["fine_info"]["line_search_steps"]
+    assert len(steps) == 10 and all(0 < s <= 1 for s in steps)  # the default ten Newton steps, none rejected
+
+
 def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(cases):
     """After the image step the fitted displacement is kept bit for bit (its interior comes from
     the CTs) and only the stress is the neo-Hookean one; with a stiffness map the neo-Hookean
