@@ -497,21 +497,27 @@ class SpringPlanes:
 
 def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree,
                   forward_weights: np.ndarray, backward_weights: np.ndarray | None = None,
-                  fixed_positions: np.ndarray | None = None) -> SpringPlanes:
+                  fixed_positions: np.ndarray | None = None, fixed_reach_mm: float = np.inf) -> SpringPlanes:
     """The springs of the current correspondences, surface positions (b, 3) LPS mm of ``surf``:
     forward, each surface node to the tangent plane of its nearest EI vertex (weights (b,) mN/mm);
     with ``backward_weights`` (p,) also backward, each EI vertex's tangent plane pulling the surface
     node nearest to it. Forward springs alone let the EE surface slide along the EI surface but
     never reach into EI parts that no EE node is near (a recess the EE lung does not fill yet);
     backward springs pull a node into each of them. EI vertices nearer to one of the fixed
-    boundary nodes (``fixed_positions`` (f, 3) LPS mm) than to any surface node pull nothing: they
-    belong to the hilum, which must not drag its free neighbours onto itself."""
+    boundary nodes (``fixed_positions`` (f, 3) LPS mm) than to any surface node, and within
+    ``fixed_reach_mm`` of it, pull nothing: the hilum already matches them, and pulling its free
+    neighbours onto it would only distort the lung around it. EI vertices farther away pull their
+    nearest free node even when a fixed node is nearer: no fixed node can reach them."""
     _, nearest = tree.query(positions)
     normals, points, nodes, weights = target.normals[nearest], target.points[nearest], surf.nodes, forward_weights
     if backward_weights is not None:
         fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
-        _, pulled = cKDTree(np.vstack([positions, fixed])).query(target.points)
-        free = pulled < len(positions)
+        _, pulled = cKDTree(positions).query(target.points)
+        free = np.ones(len(target.points), bool)
+        if len(fixed):
+            to_fixed, _ = cKDTree(fixed).query(target.points)
+            to_free = np.linalg.norm(target.points - positions[pulled], axis=1)
+            free = ~((to_fixed < to_free) & (to_fixed <= fixed_reach_mm))
         normals = np.vstack([normals, target.normals[free]])
         points = np.vstack([points, target.points[free]])
         nodes = np.concatenate([nodes, surf.nodes[pulled[free]]])
@@ -586,7 +592,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     plus the spring Hessian, then a backtracking line search on Pi. W is infinite for an inverted
     element, so every accepted state has all J > 0: unlike the linear springs, which fold the
     mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
-    coarse displacement (0 unless shifted). Displacements (n, 3) LPS mm.
+    coarse displacement (0 unless shifted); EI vertices that a fixed node matches within the median
+    boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
@@ -595,6 +602,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
     tree = target.tree
     load = np.asarray(coarse_load, dtype=float).ravel()
+    edges = regions.facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    spacing = float(np.median(np.linalg.norm(mesh.points[edges[:, 0]] - mesh.points[edges[:, 1]], axis=1)))
     u = coarse.displacement.copy()
     history = [coarse.rms_residual_mm]
     steps: list[float] = []
@@ -608,7 +617,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         x = mesh.points + u
         backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
         planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
-                               fixed_positions=x[regions.fixed_nodes])
+                               fixed_positions=x[regions.fixed_nodes], fixed_reach_mm=spacing)
         F = mechanics.displacement_gradient(mesh, u, gradients) + np.eye(3)
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load

@@ -335,8 +335,8 @@ def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case
 def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_system(fitted_case):
     """The springs' gradient is their energy's derivative (central differences) and the Hessian is
     exact (the energy is quadratic for fixed correspondences), with and without backward springs;
-    EI points nearest to a fixed node get no backward spring; ``surface_spring_system`` is the same
-    forward quadratic in the displacement."""
+    EI points nearest to a fixed node, within its reach, get no backward spring;
+    ``surface_spring_system`` is the same forward quadratic in the displacement."""
     mesh, facets, labelled, _, _ = fitted_case
     nodes = np.unique(facets)
     target = fitting.target_surface(1.1 * mesh.points[nodes], np.searchsorted(nodes, facets), max_edge_mm=3.0)
@@ -354,9 +354,12 @@ def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_
         assert abs(slope - gradient @ direction.ravel()) <= 1e-6 * abs(slope)
         np.testing.assert_allclose(planes.hessian(mesh.n_nodes) @ direction.ravel(),
                                    planes.gradient(x + direction) - gradient, atol=1e-9 * np.abs(gradient).max())
-    hilum = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
-                                  fixed_positions=x[labelled.fixed_nodes])
-    assert len(surf.nodes) < len(hilum.nodes) < len(planes.nodes)  # EI points by the hilum pull nothing
+    def backward_count(reach):
+        return len(fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
+                                         fixed_positions=x[labelled.fixed_nodes], fixed_reach_mm=reach).nodes)
+
+    # EI points by the hilum pull nothing, unless they are beyond the fixed nodes' reach
+    assert len(surf.nodes) < backward_count(np.inf) < backward_count(3.0) < backward_count(0.0) == len(planes.nodes)
     S, r = fitting.surface_spring_system(u, surf, target, target.tree, mesh.n_nodes, spring=forward)
     planes = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward)
     np.testing.assert_allclose(S @ u.ravel() - r, planes.gradient(x), atol=1e-9 * np.abs(r).max())
