@@ -805,6 +805,17 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         if missing:
             slicer.util.pip_install(missing)
 
+    def _phantomParameterNode(self, logic):
+        """Load the phantom and set it as the parameter node's inputs (EE, EI and fixed segments,
+        the EE CT as reference); returns (parameter node, loadPhantom's nodes)."""
+        inputs = logic.loadPhantom()
+        p = logic.getParameterNode()
+        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
+        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
+        p.referenceVolume = inputs["ee_ct"]
+        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        return p, inputs
+
     def _coarseOptions(self):
         from LungFERegLib import pipeline
 
@@ -879,7 +890,7 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.delayDisplay("Regional stiffness and neo-Hookean material from the parameter node")
         self._ensureDependencies()
         logic = LungFERegLogic()
-        inputs = logic.loadPhantom()
+        p, inputs = self._phantomParameterNode(logic)
         ct = inputs["ee_ct"]
         geometry = logic.referenceGeometry(ct)
         zRas = slicer_adapter.voxel_centres_ras(geometry)[:, 2].reshape(geometry.array_shape)
@@ -888,11 +899,6 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         labels = np.where(zRas > zCut, 2, 1).astype(np.int16)
         labelMap = slicer.util.addVolumeFromArray(labels, slicer_adapter.ijk_to_ras_from_geometry(geometry),
                                                   "stiffness labels", "vtkMRMLLabelMapVolumeNode")
-        p = logic.getParameterNode()
-        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
-        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
-        p.referenceVolume = ct
-        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.NONE, False
         p.material = Material.NEO_HOOKEAN
         p.stiffnessMap, p.regionalModuli = labelMap, "2=10"
@@ -916,12 +922,7 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.delayDisplay("Graded mesher from the parameter node")
         self._ensureDependencies()
         logic = LungFERegLogic()
-        inputs = logic.loadPhantom()
-        p = logic.getParameterNode()
-        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
-        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
-        p.referenceVolume = inputs["ee_ct"]
-        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        p, _ = self._phantomParameterNode(logic)
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.NONE, False
         p.mesher, p.surfaceMeshSizeMm = Mesher.GMSH, 1.5
         p.createModels = p.createTransform = False
@@ -945,12 +946,7 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.delayDisplay("Hyperelastic fine step from the parameter node")
         self._ensureDependencies()
         logic = LungFERegLogic()
-        inputs = logic.loadPhantom()
-        p = logic.getParameterNode()
-        p.eeSegmentation, p.eeSegmentId = inputs["ee_segmentation"], inputs["ee_segment_id"]
-        p.eiSegmentation, p.eiSegmentId = inputs["ei_segmentation"], inputs["ei_segment_id"]
-        p.referenceVolume = inputs["ee_ct"]
-        p.fixedSegmentation, p.fixedSegmentId = inputs["fixed_segmentation"], inputs["fixed_segment_id"]
+        p, _ = self._phantomParameterNode(logic)
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.HYPERELASTIC, False
         p.createModels = p.createTransform = False
         summary = logic.processParameterNode(p)["result"].summary
