@@ -798,6 +798,17 @@ def _psd_part(blocks: np.ndarray) -> np.ndarray:
     return np.einsum("mij,mj,mkj->mik", vectors, np.maximum(eigenvalues, 0.0), vectors)
 
 
+def _tangent_blocks(G: np.ndarray, F_inv: np.ndarray, volumes: np.ndarray, lam: np.ndarray, mu: np.ndarray,
+                    ln_J: np.ndarray) -> np.ndarray:
+    """Element tangents (m, k, 3, k, 3) of ``neo_hookean_tangent``'s formula for gradients G
+    (m, k, 3) of k shape functions (k = 4 for the tet's nodes)."""
+    g = np.einsum("maj,mjq->maq", G, F_inv)
+    ke = (volumes * mu)[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] \
+        * np.eye(3)[None, None, :, None, :]
+    ke = ke + (volumes * (mu - lam * ln_J))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
+    return ke + (volumes * lam)[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+
+
 def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray, ln_J: np.ndarray,
                         lam: np.ndarray, mu: np.ndarray, chunk_size: int = ASSEMBLY_CHUNK,
                         project: bool = False) -> sp.csr_matrix:
@@ -813,22 +824,25 @@ def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray,
     project: replace each element's 12 x 12 matrix by its positive semi-definite part (projected
     Newton, Teran et al. 2005): far from the reference the neo-Hookean energy is not convex and its
     tangent can be indefinite, where a Cholesky factor fails and a Newton step need not descend.
+    The projection is computed on the equivalent 9 x 9 matrix of the element's deformation
+    (translations removed): the same result as the 12 x 12 eigendecomposition, in half the time.
     """
     volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
     n_dofs = 3 * mesh.n_nodes
-    eye = np.eye(3)[None, None, :, None, :]
 
     def parts():
         for start in range(0, mesh.n_tets, chunk_size):
             idx = slice(start, start + chunk_size)
-            G = gradients[idx]
-            g = np.einsum("maj,mjq->maq", G, F_inv[idx])
-            v = volumes[idx]
-            ke = (v * mu[idx])[:, None, None, None, None] * np.einsum("maj,mbj->mab", G, G)[:, :, None, :, None] * eye
-            ke += (v * (mu[idx] - lam[idx] * ln_J[idx]))[:, None, None, None, None] * np.einsum("mak,mbi->maibk", g, g)
-            ke += (v * lam[idx])[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
+            material = (volumes[idx], lam[idx], mu[idx], ln_J[idx])
             if project:
-                ke = _psd_part(ke.reshape(-1, 12, 12))
+                # G = Q R with orthonormal Q (4 x 3): the element matrix is Q (x) I times the 9 x 9
+                # matrix of the same form with R's rows as gradients, so its positive part is that
+                # of the 9 x 9 one, mapped back (the translations stay its null space)
+                q, r = np.linalg.qr(gradients[idx])
+                reduced = _psd_part(_tangent_blocks(r, F_inv[idx], *material).reshape(-1, 9, 9))
+                ke = np.einsum("map,mpiqk,mbq->maibk", q, reduced.reshape(-1, 3, 3, 3, 3), q, optimize=True)
+            else:
+                ke = _tangent_blocks(gradients[idx], F_inv[idx], *material)
             dofs = _tet_dofs(mesh.tets[idx])
             rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
             cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()

@@ -492,8 +492,9 @@ def test_neo_hookean_forces_are_the_energy_gradient_and_the_residual_form():
 def test_projected_neo_hookean_tangent_is_positive_semidefinite_and_exact_where_convex():
     """Compressed to J = 1/8 the neo-Hookean tangent is indefinite (the energy is not convex far
     from the reference state); the projected one is positive semi-definite there and differs from it by a positive semi-definite part (each
-    element's negative eigenvalues removed), and it equals the exact tangent in the reference
-    state, where every element's matrix is the linear stiffness."""
+    element's negative eigenvalues removed, exactly as a 12 x 12 eigendecomposition per element
+    would), and it equals the exact tangent in the reference state, where every element's matrix is
+    the linear stiffness."""
     mesh = transformed(box_mesh((2, 2, 2), (1.0, 1.2, 0.9), jitter=0.2), OBLIQUE)
     m = mesh.n_tets
     lam, mu = (np.full(m, value) for value in M.lame_parameters(1.0, 0.3))
@@ -511,6 +512,17 @@ def test_projected_neo_hookean_tangent_is_positive_semidefinite_and_exact_where_
     assert np.linalg.eigvalsh(projected).min() >= -1e-10 * scale
     np.testing.assert_allclose(projected, projected.T, atol=1e-12 * scale)
     assert np.linalg.eigvalsh(projected - exact).min() >= -1e-10 * scale  # only negative parts removed
+    brute = np.zeros_like(exact)  # each element's 12 x 12 matrix projected by its own eigendecomposition
+    F = M.displacement_gradient(mesh, compressed, gradients) + np.eye(3)
+    F_inv, ln_J = np.linalg.inv(F), np.log(M.determinant(F))
+    for e, tet in enumerate(mesh.tets):
+        single = TetMesh(mesh.points[tet], np.arange(4)[None])
+        block = M.neo_hookean_tangent(single, gradients[e:e + 1], F_inv[e:e + 1], ln_J[e:e + 1], lam[e:e + 1],
+                                      mu[e:e + 1]).toarray()
+        w, v = np.linalg.eigh(block)
+        dofs = (3 * tet[:, None] + np.arange(3)).ravel()
+        brute[np.ix_(dofs, dofs)] += (v * np.maximum(w, 0.0)) @ v.T
+    np.testing.assert_allclose(projected, brute, atol=1e-10 * scale)
     undeformed = np.zeros(3 * mesh.n_nodes)
     np.testing.assert_allclose(tangents(undeformed, True), tangents(undeformed, False), atol=1e-12 * scale)
 
