@@ -65,7 +65,8 @@ def _options_from(args: argparse.Namespace):
                                fit_hu_offset=args.fit_hu_offset,
                                regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
                                field_spacing_mm=args.field_spacing, material=args.material,
-                               mesher=args.mesher, surface_mesh_size_mm=args.surface_mesh_size).validated()
+                               mesher=args.mesher, surface_mesh_size_mm=args.surface_mesh_size,
+                               hyperelastic_iterations=args.hyperelastic_iterations).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -221,6 +222,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--field-spacing", type=float, default=None, metavar="MM",
                    help="pressure-field step: spacing of its traction basis in mm (default: 2.5 mesh sizes or "
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")
+    p.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
+                   help="hyperelastic step: Newton iterations, the first four with forward springs only "
+                        "(default 10; more fit closer, each costs about one factorisation)")
     p.add_argument("--solver", choices=("auto", "direct", "amg"), default="auto",
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",

@@ -48,6 +48,11 @@ HILUM_MODES = ("fixed", "translate")
 #: the linear solution), after the image step the fitted displacement is kept as it is (its
 #: interior comes from the CTs, which a re-solve would discard).
 MATERIALS = ("linear", "neo-hookean")
+#: The hyperelastic step's Newton iterations by default, and how many of them use forward springs
+#: only (fitting.fine_hyperelastic). On COPD 3 (graded, 2.3 mm surface) 16 iterations instead of 10
+#: lower the TRE from 4.26 to 4.19 mm, for 90 s more (README, *Graded meshes*).
+HYPERELASTIC_ITERATIONS = 10
+HYPERELASTIC_FORWARD = 4
 
 
 class Cancelled(RuntimeError):
@@ -80,6 +85,8 @@ class RegistrationOptions:
     # boundary triangles of surface_mesh_size_mm, None: a third of mesh_size_mm; optional package)
     mesher: str = "stuffing"
     surface_mesh_size_mm: float | None = None
+    # hyperelastic step: Newton iterations (the first four with forward springs only); None: 10
+    hyperelastic_iterations: int | None = None
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -103,6 +110,10 @@ class RegistrationOptions:
             raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
             raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
+        iterations = self.hyperelastic_iterations
+        if iterations is not None and not (float(iterations).is_integer() and iterations > HYPERELASTIC_FORWARD):
+            raise InputError(f"--hyperelastic-iterations must be a whole number above {HYPERELASTIC_FORWARD} (the "
+                             f"forward-only iterations it starts with), got {iterations}")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
         labels = [label for label, _ in self.regional_moduli_kpa]
         if len(set(labels)) != len(labels):
@@ -283,7 +294,9 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     if method == "hyperelastic":
         return fitting.fine_hyperelastic(mesh, boundary, surf, target, coarse, coarse_load, stiffness_E,
                                          options.poisson_ratio, stiffness_kpa_per_mm=E / size,
-                                         method=options.solver, progress=progress)
+                                         iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
+                                         forward_iterations=HYPERELASTIC_FORWARD, method=options.solver,
+                                         progress=progress)
     if method == "displacement":
         return fitting.fine_displacement(stiffness, mesh, boundary, surf, target, coarse,
                                          smoothing_mm=2.0 * size, method=options.solver)
@@ -500,6 +513,9 @@ def register(
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
+    if options.hyperelastic_iterations is not None and options.fine != "hyperelastic":
+        raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
+                         f"'{options.fine}'; drop it or use --fine hyperelastic")
     stages = _Stages(STAGES, progress)
     E, nu = options.youngs_modulus_kpa, options.poisson_ratio
 
@@ -617,7 +633,8 @@ def register(
                     "smoothing_mm": smoothing, "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
                     "regional_E_kPa": regional, "material": options.material, "material_info": material_info,
                     "field_spacing_mm": options.field_spacing_mm, "mesher": options.mesher,
-                    "surface_mesh_size_mm": surface_size},
+                    "surface_mesh_size_mm": surface_size,
+                    "hyperelastic_iterations": options.hyperelastic_iterations},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

@@ -510,6 +510,23 @@ def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs):
     assert len(steps) == 10 and all(0 < s <= 1 for s in steps)  # the default ten Newton steps, none rejected
 
 
+def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
+    """--hyperelastic-iterations sets the number of Newton steps (recorded), must leave at least
+    one two-way step after the four forward ones, and is refused with another fine step."""
+    case = cases("lps")
+    for bad in (4, 2.5, -1):
+        with pytest.raises(InputError, match="--hyperelastic-iterations must be a whole number above 4"):
+            RegistrationOptions(fine="hyperelastic", hyperelastic_iterations=bad).validated()
+    with pytest.raises(InputError, match="but the fine step is 'springs'; drop it or use --fine hyperelastic"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=3.0, fine="springs", hyperelastic_iterations=6))
+    result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                               RegistrationOptions(mesh_size_mm=3.0, fine="hyperelastic", hyperelastic_iterations=5),
+                               fixed_mask=case.fixed_mask)
+    assert len(result.summary["loads"]["fine_info"]["line_search_steps"]) == 5
+    assert result.summary["options"]["hyperelastic_iterations"] == 5
+
+
 def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(cases):
     """After the image step the fitted displacement is kept bit for bit (its interior comes from
     the CTs) and only the stress is the neo-Hookean one; with a stiffness map the neo-Hookean

@@ -14,7 +14,8 @@ checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
 [--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,hyperelastic+shift,none]
-[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh] [--no-niftyreg]
+[--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh [--surface-mesh-size MM]]
+[--hyperelastic-iterations N] [--no-niftyreg]
 [--reuse] [--report PATH.md]``. Expensive results are cached in --out and reused with --reuse.
 Writes benchmarks/results/validate_real.md and .json (``--report``: elsewhere; the graded-mesh
 run is in validate_real_gmsh.md).
@@ -122,9 +123,12 @@ def inside_mask(mask: np.ndarray, ijk: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- FE runs
 
 def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, reuse: bool,
-           mesher: str = "stuffing") -> dict:
+           mesher: str = "stuffing", surface_size_mm: float | None = None,
+           hyperelastic_iterations: int | None = None) -> dict:
     """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options.
-    fine: a fine method, with "+shift" appended for ``--hilum translate``. mesher: ``--mesher``."""
+    fine: a fine method, with "+shift" appended for ``--hilum translate``. mesher, surface_size_mm,
+    hyperelastic_iterations: ``--mesher``, ``--surface-mesh-size``, ``--hyperelastic-iterations``
+    (the last only for the hyperelastic step)."""
     fine, shift = fine.removesuffix("+shift"), fine.endswith("+shift")
     hilum = "translate" if shift else "fixed"
     record = out / "validation_run.json"
@@ -136,9 +140,14 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         mask, geometry = read_mask(ee)
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
-    options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher).validated()
+    iterations = hyperelastic_iterations if fine == "hyperelastic" else None
+    options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher,
+                                  surface_mesh_size_mm=surface_size_mm,
+                                  hyperelastic_iterations=iterations).validated()
     command = (f"lungfereg run --ee {ee} --ei {ei} --out {out} --fine {fine}"
                + (" --hilum translate" if shift else "") + (f" --mesher {mesher}" if mesher != "stuffing" else "")
+               + (f" --surface-mesh-size {surface_size_mm:g}" if surface_size_mm else "")
+               + (f" --hyperelastic-iterations {iterations}" if iterations else "")
                + (f" --mesh-size {size:.4f}" if size else "") + " --overwrite")
     COMMANDS.append(command)
     log(f"$ {command}")
@@ -363,7 +372,8 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         label = fine if tets is None else f"{fine}, ~{tets // 1000}k tets"
         out = args.out / name / (fine if tets is None else f"{fine}_{tets}")
         try:
-            entry = fe_run(ee, ei, out, fine, tets, args.reuse, args.mesher)
+            entry = fe_run(ee, ei, out, fine, tets, args.reuse, args.mesher, args.surface_mesh_size,
+                           args.hyperelastic_iterations)
             run = fe_metrics(entry)
             run["folder"] = str(out)
             run["hausdorff_split"] = hausdorff_split(out)
@@ -633,6 +643,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mesher", choices=meshing.MESHERS, default="stuffing",
                         help="the runs' --mesher (gmsh: graded, boundary a third of the mesh size); the floors "
                              "use the same mesher")
+    parser.add_argument("--surface-mesh-size", type=float, default=None, metavar="MM",
+                        help="with --mesher gmsh: the runs' --surface-mesh-size (default: a third of the mesh size)")
+    parser.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
+                        help="the hyperelastic runs' --hyperelastic-iterations (default 10)")
     parser.add_argument("--no-niftyreg", action="store_true", help="skip the NiftyReg baseline")
     parser.add_argument("--threads", type=int, default=2, help="reg_f3d -omp threads")
     parser.add_argument("--reuse", action="store_true", help="reuse FE runs and baselines cached in --out")
