@@ -181,6 +181,7 @@ class LungFERegParameterNode:
     fineMethod: FineMethod = FineMethod.AUTO
     material: Material = Material.LINEAR
     fieldSpacingMm: Annotated[float, WithinRange(0.0, 500.0)] = 0.0
+    hyperelasticIterations: Annotated[int, WithinRange(0, 100)] = 0
     stiffnessMap: vtkMRMLLabelMapVolumeNode
     regionalModuli: str = ""
     solver: Solver = Solver.AUTO
@@ -510,6 +511,8 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             field_spacing_mm=slicer_adapter.field_spacing_from_gui(p.fieldSpacingMm, p.fineMethod.value,
                                                                    p.eiVolume is not None),
             regional_moduli_kpa=regionalModuli,
+            hyperelastic_iterations=slicer_adapter.hyperelastic_iterations_from_gui(p.hyperelasticIterations,
+                                                                                    p.fineMethod.value),
         )
         return self.process(
             p.eeSegmentation, p.eeSegmentId, p.eiSegmentation, p.eiSegmentId, p.referenceVolume,
@@ -948,8 +951,10 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         logic = LungFERegLogic()
         p, _ = self._phantomParameterNode(logic)
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.HYPERELASTIC, False
+        p.hyperelasticIterations = 6
         p.createModels = p.createTransform = False
         summary = logic.processParameterNode(p)["result"].summary
+        self.assertEqual(len(summary["loads"]["fine_info"]["line_search_steps"]), 6)
         self.assertEqual(summary["options"]["fine"], "hyperelastic")
         self.assertEqual(summary["options"]["material"], "neo-hookean")
         self.assertEqual(summary["mesh"]["inverted_elements"], 0)

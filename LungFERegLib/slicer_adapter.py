@@ -445,6 +445,18 @@ def field_spacing_from_gui(spacing_mm: float, fine_method: str, ei_ct_selected: 
     return float(spacing_mm)
 
 
+def hyperelastic_iterations_from_gui(iterations: int, fine_method: str) -> int | None:
+    """The module's "Hyperelastic iterations" (0 = automatic) ->
+    ``RegistrationOptions.hyperelastic_iterations``. Raises InputError, worded for the GUI, when a
+    number is set but the fine step is not the hyperelastic one."""
+    if iterations <= 0:
+        return None
+    if fine_method != "hyperelastic":
+        raise InputError(f"hyperelastic iterations are set but the fine step is '{fine_method}': set the fine "
+                         "step to hyperelastic, or the iterations to 0")
+    return int(iterations)
+
+
 # --- dependencies --------------------------------------------------------------------------------
 
 def parse_requirements(text: str) -> list[tuple[str, str]]:

@@ -372,6 +372,13 @@ def test_field_spacing_from_the_gui():
         sa.field_spacing_from_gui(20.0, "springs", False)
 
 
+def test_hyperelastic_iterations_from_the_gui():
+    assert sa.hyperelastic_iterations_from_gui(0, "springs") is None  # 0: automatic, whatever the fine step
+    assert sa.hyperelastic_iterations_from_gui(16, "hyperelastic") == 16
+    with pytest.raises(io.InputError, match="fine step is 'auto': set the fine step to hyperelastic"):
+        sa.hyperelastic_iterations_from_gui(16, "auto")
+
+
 def test_regional_moduli_from_the_gui_text():
     from LungFERegLib.pipeline import parse_regional_moduli
 

@@ -107,7 +107,8 @@ def test_bound_widgets_match_parameter_types():
     (parameterNodeWrapper picks connectors by exact widget class and unannotated type)."""
     annotations = _parameter_annotations()
     enums = {"FineMethod", "Solver", "Material", "Mesher"}
-    accepted = {"QDoubleSpinBox": {"float"}, "QCheckBox": {"bool"}, "QLineEdit": {"str"}, "QComboBox": enums}
+    accepted = {"QDoubleSpinBox": {"float"}, "QSpinBox": {"int"}, "QCheckBox": {"bool"}, "QLineEdit": {"str"},
+                "QComboBox": enums}  # Slicer's guiConnectors: QSliderOrSpinBoxToIntConnector takes int
     bound = {}
     for name, (cls, element) in _ui_widgets().items():
         for prop in element.findall("property"):
