@@ -50,7 +50,7 @@ HILUM_MODES = ("fixed", "translate")
 MATERIALS = ("linear", "neo-hookean")
 #: The hyperelastic step's Newton iterations by default, and how many of them use forward springs
 #: only (fitting.fine_hyperelastic). On COPD 3 (graded, 2.3 mm surface) 16 iterations instead of 10
-#: lower the TRE from 4.26 to 4.19 mm, for 90 s more (README, *Graded meshes*).
+#: lower the TRE from 4.26 to 4.19 mm, for about 50 s more (README, *Graded meshes*).
 HYPERELASTIC_ITERATIONS = 10
 HYPERELASTIC_FORWARD = 4
 
