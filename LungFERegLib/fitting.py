@@ -38,6 +38,7 @@ from scipy.optimize import lsq_linear
 from scipy.spatial import cKDTree
 
 from . import mechanics
+from .io import InputError
 from .mesh import TetMesh, facet_normals, node_components, tet_signed_volumes
 from .regions import DIAPHRAGM, MEDIASTINAL, REGION_NAMES, RIB_CAGE, BoundaryRegions, surface_smoothing_weights
 from .surfaces import vertex_normals
@@ -596,6 +597,11 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
+    n_inverted = inverted_elements(mesh, coarse.displacement)
+    if n_inverted:
+        raise InputError(f"the coarse fit already inverts {n_inverted} elements, where the neo-Hookean model of the "
+                         "hyperelastic step is undefined (J <= 0): use a larger --mesh-size or --surface-mesh-size, "
+                         "or another fine step")
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = mechanics.element_gradient_operators(mesh)

@@ -393,3 +393,17 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     assert fitting.inverted_elements(mesh, hyper.displacement) == 0
     assert hyper.history[-1] < hyper.history[0] and hyper.info["line_search_steps"][0] > 0
     np.testing.assert_array_equal(hyper.displacement[labelled.fixed_nodes], 0.0)
+
+
+def test_hyperelastic_fit_refuses_a_coarse_fit_that_already_inverts_elements(fitted_case):
+    """The neo-Hookean energy is undefined at J <= 0, so a folded start is an input error that
+    says what to change, not a NaN."""
+    mesh, facets, labelled, _, _ = fitted_case
+    nodes = np.unique(facets)
+    target = fitting.target_surface(mesh.points[nodes], np.searchsorted(nodes, facets))
+    folded = np.zeros_like(mesh.points)
+    folded[:, 0] = -2.0 * mesh.points[:, 0]  # x -> -x: every tet inside out
+    coarse = fitting.FitResult(folded, {}, 1, 0.0)
+    with pytest.raises(InputError, match="coarse fit already inverts 4096 elements.*--surface-mesh-size"):
+        fitting.fine_hyperelastic(mesh, labelled, fitting.surface_nodes(mesh, labelled), target, coarse,
+                                  np.zeros(3 * mesh.n_nodes), 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
