@@ -354,6 +354,7 @@ def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_
         assert abs(slope - gradient @ direction.ravel()) <= 1e-6 * abs(slope)
         np.testing.assert_allclose(planes.hessian(mesh.n_nodes) @ direction.ravel(),
                                    planes.gradient(x + direction) - gradient, atol=1e-9 * np.abs(gradient).max())
+
     def backward_count(reach):
         return len(fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
                                          fixed_positions=x[labelled.fixed_nodes], fixed_reach_mm=reach).nodes)
@@ -370,7 +371,7 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     (a recess the EE lung does not fill). The forward springs slide past the bump; the two-way
     hyperelastic springs reach into it, fit the whole surface closer and invert no element
     (measured: bump-side node-set distance 10.1 coarse, 7.7 springs, 4.2 mm hyperelastic; RMS
-    residual 0.35 and 0.14 mm)."""
+    residual 0.35 and 0.14 mm, smallest J 1.00 and 0.95)."""
     mesh, facets, labelled, solver, patterns = fitted_case
     nodes = np.unique(facets)
     triangles = np.searchsorted(nodes, facets)
