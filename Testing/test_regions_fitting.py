@@ -394,6 +394,9 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     assert fitting.inverted_elements(mesh, hyper.displacement) == 0
     assert hyper.history[-1] < hyper.history[0] and hyper.info["line_search_steps"][0] > 0
     np.testing.assert_array_equal(hyper.displacement[labelled.fixed_nodes], 0.0)
+    amg = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3,
+                                    method="amg")  # the large meshes' solver: the same fit
+    np.testing.assert_allclose(amg.displacement, hyper.displacement, atol=1e-3)
 
 
 def test_hyperelastic_fit_refuses_a_coarse_fit_that_already_inverts_elements(fitted_case):
