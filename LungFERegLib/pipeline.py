@@ -386,18 +386,22 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
 def _element_statistics(fields: dict[str, np.ndarray], volumes: np.ndarray,
                         names: tuple[str, ...] = (*TENSOR_COMPONENTS, "J")) -> dict:
     """Volume-weighted mean and SD over the tets of each named per-tet field (default: the strain
-    components and J)."""
+    components and J), and its smallest and largest tet value (a few extreme tets, e.g. the
+    recess tips a surface fit stretches, show there and not in the SD)."""
     out = {}
     for name in names:
         mean = float(np.average(fields[name], weights=volumes))
-        out[name] = {"mean": mean, "std": float(np.sqrt(np.average((fields[name] - mean) ** 2, weights=volumes)))}
+        out[name] = {"mean": mean, "std": float(np.sqrt(np.average((fields[name] - mean) ** 2, weights=volumes))),
+                     "min": float(np.min(fields[name])), "max": float(np.max(fields[name]))}
     return out
 
 
 def _grid_statistics(grid_strain: resample.GriddedCellFields) -> dict:
-    """Mean and SD over the voxels inside the mesh of each strain component and J."""
+    """Mean, SD, smallest and largest value over the voxels inside the mesh of each strain
+    component and J."""
     values = {name: grid_strain.inside_values(name).astype(float) for name in (*TENSOR_COMPONENTS, "J")}
-    return {name: {"mean": float(v.mean()), "std": float(v.std())} for name, v in values.items()}
+    return {name: {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
+            for name, v in values.items()}
 
 
 class _OneOpenBLASThread:

@@ -172,7 +172,9 @@ def test_summary_keys_and_values(summary):
     assert err["mean_mm"] <= err["hd95_mm"] <= err["surface_hausdorff_mm"] + 1e-9
     assert 35.0 < err["characteristic_length_mm"] < 45.0  # the phantom's EE lung height (40-43 mm nominal)
     for c in (*TENSOR_COMPONENTS, "J"):
-        assert np.isfinite(summary["strain"][c]["mean"]) and summary["strain"][c]["std"] >= 0, c
+        stats = summary["strain"][c]
+        assert np.isfinite(stats["mean"]) and stats["std"] >= 0, c
+        assert stats["min"] <= stats["mean"] <= stats["max"], c
     assert summary["strain"]["J"]["mean"] > 1.1  # inspiration: the lung gains volume
     loads = summary["loads"]
     assert "kPa" in loads["unit"]
