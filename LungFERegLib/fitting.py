@@ -46,6 +46,12 @@ from .surfaces import vertex_normals
 log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 
+#: ``fine_hyperelastic``'s Newton iterations by default, and how many of them use forward springs
+#: only. On COPD 3 (graded, 2.3 mm surface) 16 iterations instead of 10 lower the TRE from 4.26 to
+#: 4.19 mm, for about 50 s more (README, *Graded meshes*).
+HYPERELASTIC_ITERATIONS = 10
+HYPERELASTIC_FORWARD = 4
+
 
 @dataclass(frozen=True)
 class TargetSurface:
@@ -576,7 +582,8 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
 
 def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNodes, target: TargetSurface,
                       coarse: FitResult, coarse_load: np.ndarray, E: float | np.ndarray, nu: float,
-                      stiffness_kpa_per_mm: float, iterations: int = 10, forward_iterations: int = 4,
+                      stiffness_kpa_per_mm: float, iterations: int = HYPERELASTIC_ITERATIONS,
+                      forward_iterations: int = HYPERELASTIC_FORWARD,
                       method: str = "auto", progress: Progress | None = None) -> FitResult:
     """Sliding springs on the compressible neo-Hookean model: minimise
 
@@ -615,8 +622,10 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     steps: list[float] = []
     solver = None
 
-    def total_energy(v: np.ndarray, planes: SpringPlanes) -> float:
-        F = mechanics.displacement_gradient(mesh, v, gradients) + np.eye(3)
+    def deformation(v: np.ndarray) -> np.ndarray:
+        return mechanics.displacement_gradient(mesh, v, gradients) + np.eye(3)
+
+    def total_energy(v: np.ndarray, F: np.ndarray, planes: SpringPlanes) -> float:
         return mechanics.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel() + planes.energy(mesh.points + v)
 
     for iteration in range(iterations):
@@ -624,7 +633,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
         planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
                                fixed_positions=x[regions.fixed_nodes], fixed_reach_mm=spacing)
-        F = mechanics.displacement_gradient(mesh, u, gradients) + np.eye(3)
+        F = deformation(u)
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
                     + planes.gradient(x))
@@ -635,8 +644,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         else:
             solver = mechanics.make_solver(hessian, fixed_dofs, method=method, points=mesh.points)
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
-        current, step = total_energy(u, planes), 1.0
-        while total_energy(u + step * du, planes) > current:  # inf (an inverted element) is rejected too
+        current, step = total_energy(u, F, planes), 1.0
+        while total_energy(u + step * du, deformation(u + step * du), planes) > current:  # inf: an inverted element
             step *= 0.5
             if step < 1e-3:
                 step = 0.0

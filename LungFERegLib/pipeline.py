@@ -48,11 +48,6 @@ HILUM_MODES = ("fixed", "translate")
 #: the linear solution), after the image step the fitted displacement is kept as it is (its
 #: interior comes from the CTs, which a re-solve would discard).
 MATERIALS = ("linear", "neo-hookean")
-#: The hyperelastic step's Newton iterations by default, and how many of them use forward springs
-#: only (fitting.fine_hyperelastic). On COPD 3 (graded, 2.3 mm surface) 16 iterations instead of 10
-#: lower the TRE from 4.26 to 4.19 mm, for about 50 s more (README, *Graded meshes*).
-HYPERELASTIC_ITERATIONS = 10
-HYPERELASTIC_FORWARD = 4
 
 
 class Cancelled(RuntimeError):
@@ -70,7 +65,8 @@ class RegistrationOptions:
     solver: str = "auto"  # "auto", "direct" or "amg"
     green_lagrange: bool = True  # also output Green-Lagrange strain
     load_basis: str = "regional"  # coarse patterns: "regional" or the paper's two ("paper")
-    smoothing_mm: float | None = None  # level-set smoothing of the masks; None: half the mesh size (gmsh: the surface size)
+    # level-set smoothing of the masks; None: half the mesh size (gmsh: the surface size)
+    smoothing_mm: float | None = None
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
     hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
     fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
@@ -111,8 +107,9 @@ class RegistrationOptions:
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
             raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
         iterations = self.hyperelastic_iterations
-        if iterations is not None and not (float(iterations).is_integer() and iterations > HYPERELASTIC_FORWARD):
-            raise InputError(f"--hyperelastic-iterations must be a whole number above {HYPERELASTIC_FORWARD} (the "
+        forward = fitting.HYPERELASTIC_FORWARD
+        if iterations is not None and not (float(iterations).is_integer() and iterations > forward):
+            raise InputError(f"--hyperelastic-iterations must be a whole number above {forward} (the "
                              f"forward-only iterations it starts with), got {iterations}")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
         labels = [label for label, _ in self.regional_moduli_kpa]
@@ -294,9 +291,8 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     if method == "hyperelastic":
         return fitting.fine_hyperelastic(mesh, boundary, surf, target, coarse, coarse_load, stiffness_E,
                                          options.poisson_ratio, stiffness_kpa_per_mm=E / size,
-                                         iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
-                                         forward_iterations=HYPERELASTIC_FORWARD, method=options.solver,
-                                         progress=progress)
+                                         iterations=options.hyperelastic_iterations or fitting.HYPERELASTIC_ITERATIONS,
+                                         method=options.solver, progress=progress)
     if method == "displacement":
         return fitting.fine_displacement(stiffness, mesh, boundary, surf, target, coarse,
                                          smoothing_mm=2.0 * size, method=options.solver)
