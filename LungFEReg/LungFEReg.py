@@ -145,6 +145,18 @@ class Mesher(enum.Enum):
         return self.value
 
 
+class Hilum(enum.Enum):
+    """What the fixed airway/hilum region may do (LungFERegLib.pipeline.HILUM_MODES): stay put,
+    shift with its lung, or also deform with the surface in the hyperelastic step."""
+
+    FIXED = "fixed"
+    TRANSLATE = "translate"
+    DEFORM = "deform"
+
+    def label(self) -> str:
+        return self.value
+
+
 class Solver(enum.Enum):
     """Linear solver choice passed to the library."""
 
@@ -186,7 +198,7 @@ class LungFERegParameterNode:
     regionalModuli: str = ""
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
-    hilumTranslate: bool = False
+    hilum: Hilum = Hilum.FIXED
     fitHuOffset: bool = False
     outputPrefix: str = "LungFEReg"
     createStrainVolumes: bool = True
@@ -505,7 +517,7 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             fine=p.fineMethod.value,
             solver=p.solver.value,
             green_lagrange=p.greenLagrange,
-            hilum="translate" if p.hilumTranslate else "fixed",
+            hilum=p.hilum.value,
             fit_hu_offset=p.fitHuOffset,
             material=p.material.value,
             field_spacing_mm=slicer_adapter.field_spacing_from_gui(p.fieldSpacingMm, p.fineMethod.value,
@@ -944,17 +956,21 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.delayDisplay("Graded mesher test passed")
 
     def test_LungFERegParameterNodeHyperelastic(self):
-        """The hyperelastic fine step from the parameter node: it fits the surface closer than the
-        coarse fit, inverts no element and reports the neo-Hookean stress."""
+        """The hyperelastic fine step from the parameter node, with the hilum free to deform: it
+        fits the surface closer than the coarse fit, inverts no element, reports the neo-Hookean
+        stress and how far the released hilum moved."""
         self.delayDisplay("Hyperelastic fine step from the parameter node")
         self._ensureDependencies()
         logic = LungFERegLogic()
         p, _ = self._phantomParameterNode(logic)
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.HYPERELASTIC, False
-        p.hyperelasticIterations = 6
+        p.hyperelasticIterations, p.hilum = 6, Hilum.DEFORM
         p.createModels = p.createTransform = False
         summary = logic.processParameterNode(p)["result"].summary
         self.assertEqual(len(summary["loads"]["fine_info"]["line_search_steps"]), 6)
+        self.assertEqual(summary["options"]["hilum"], "deform")
+        self.assertTrue(summary["loads"]["fine_info"]["hilum_released"])
+        self.assertGreater(summary["loads"]["fine_info"]["hilum_motion_mm"]["max"], 0.0)
         self.assertEqual(summary["options"]["fine"], "hyperelastic")
         self.assertEqual(summary["options"]["material"], "neo-hookean")
         self.assertEqual(summary["mesh"]["inverted_elements"], 0)

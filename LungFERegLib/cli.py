@@ -232,7 +232,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hilum", choices=HILUM_MODES, default="fixed",
                    help="fixed: the airway/hilum region does not move (default); translate: each lung may "
                         "also shift rigidly, fitted with the loads (scans whose airways are not at the same "
-                        "place, e.g. pre-aligned per phase)")
+                        "place, e.g. pre-aligned per phase); deform: as translate, then the hyperelastic step "
+                        "lets the hilum follow the EI surface too (needs --fine hyperelastic)")
     p.add_argument("--fit-hu-offset", action="store_true",
                    help="image step: also fit one HU offset of the EI CT against the EE CT, for scans from "
                         "different scanners or protocols (mass preservation reads absolute HU; the summary "

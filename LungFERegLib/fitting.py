@@ -29,7 +29,7 @@ All positions LPS mm; tractions in kPa (positive pulls outward); displacements m
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -51,6 +51,9 @@ Progress = Callable[[float, str], None]
 #: 4.19 mm, for about 50 s more (README, *Graded meshes*).
 HYPERELASTIC_ITERATIONS = 10
 HYPERELASTIC_FORWARD = 4
+#: with a released hilum, the stiffness of the tethers holding the hilum nodes near their coarse
+#: positions, relative to the surface springs' (0.1 and 0.01 fitted COPD 1 alike: the springs lead)
+HILUM_TETHER = 0.1
 
 
 @dataclass(frozen=True)
@@ -227,7 +230,7 @@ def surface_nodes(mesh: TetMesh, regions: BoundaryRegions) -> SurfaceNodes:
 
 def _sum_by_node(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """Sum rows of values (p, ...) into n bins by index (p,) (a vectorised scatter-add)."""
-    flat = values.reshape(len(index), -1)
+    flat = values.reshape(len(index), int(np.prod(values.shape[1:])))
     out = np.stack([np.bincount(index, flat[:, c], minlength=n) for c in range(flat.shape[1])], axis=1)
     return out.reshape(n, *values.shape[1:])
 
@@ -584,7 +587,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                       coarse: FitResult, coarse_load: np.ndarray, E: float | np.ndarray, nu: float,
                       stiffness_kpa_per_mm: float, iterations: int = HYPERELASTIC_ITERATIONS,
                       forward_iterations: int = HYPERELASTIC_FORWARD,
-                      method: str = "auto", progress: Progress | None = None) -> FitResult:
+                      method: str = "auto", progress: Progress | None = None,
+                      release_hilum: bool = False) -> FitResult:
     """Sliding springs on the compressible neo-Hookean model: minimise
 
         Pi(u) = W(u) - f'u + sum_c k_c / 2 (n_c . (X_c + u_c) - d_c)^2
@@ -602,6 +606,13 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
     coarse displacement (0 unless shifted); EI vertices that a fixed node matches within the median
     boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm.
+
+    release_hilum: the fixed nodes anchor only the coarse fit. Here they join the sliding surface:
+    the force the anchor exerted on them in the coarse state (their neo-Hookean internal force
+    minus the coarse load there) stays on them as a load, so the coarse state is still balanced
+    there, and tether springs of ``HILUM_TETHER`` times the spring stiffness hold them, in all
+    three directions, to their coarse positions, so the lung keeps no rigid-body freedom. For
+    scans whose hilum is not a rigidly moved copy of the EE one.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
     n_inverted = inverted_elements(mesh, coarse.displacement)
@@ -612,7 +623,6 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = mechanics.element_gradient_operators(mesh)
-    fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
     tree = target.tree
     load = np.asarray(coarse_load, dtype=float).ravel()
     edges = regions.facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
@@ -625,20 +635,31 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     def deformation(v: np.ndarray) -> np.ndarray:
         return mechanics.displacement_gradient(mesh, v, gradients) + np.eye(3)
 
+    anchored = regions.fixed_nodes
+    tethers = SpringPlanes(np.zeros(0, int), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    if release_hilum:
+        anchored = np.zeros(0, dtype=regions.fixed_nodes.dtype)
+        surf = surface_nodes(mesh, replace(regions, fixed_nodes=anchored))
+        load, tethers = _released_hilum(mesh, regions, coarse.displacement, load, deformation(u), gradients, lam, mu,
+                                        volumes, HILUM_TETHER * stiffness_kpa_per_mm)
+    fixed_dofs = mechanics.node_dofs(anchored)
+
     def total_energy(v: np.ndarray, F: np.ndarray, planes: SpringPlanes) -> float:
-        return mechanics.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel() + planes.energy(mesh.points + v)
+        x = mesh.points + v
+        return (mechanics.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel() + planes.energy(x)
+                + tethers.energy(x))
 
     for iteration in range(iterations):
         x = mesh.points + u
         backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
         planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
-                               fixed_positions=x[regions.fixed_nodes], fixed_reach_mm=spacing)
+                               fixed_positions=x[anchored], fixed_reach_mm=spacing)
         F = deformation(u)
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
-                    + planes.gradient(x))
+                    + planes.gradient(x) + tethers.gradient(x))
         hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True)
-                   + planes.hessian(mesh.n_nodes))
+                   + planes.hessian(mesh.n_nodes) + tethers.hessian(mesh.n_nodes))
         if solver is not None and solver.backend == "pardiso":
             solver.refactor(hessian)  # same sparsity: PARDISO keeps its analysis
         else:
@@ -659,6 +680,29 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                  "forward" if backward is None else "two-way", step, history[-1])
         if step == 0.0 and backward is not None:
             break  # no descent along the Newton direction: the correspondences no longer change
-    return FitResult(u, {}, len(steps), history[-1], history,
-                     {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
-                      "line_search_steps": steps})
+    info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
+            "line_search_steps": steps, "hilum_released": bool(release_hilum)}
+    if release_hilum:  # how far the released hilum left its coarse position
+        moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)
+        info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
+    return FitResult(u, {}, len(steps), history[-1], history, info)
+
+
+def _released_hilum(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray, load: np.ndarray,
+                    F: np.ndarray, gradients: np.ndarray, lam: np.ndarray, mu: np.ndarray, volumes: np.ndarray,
+                    tether_kpa_per_mm: float) -> tuple[np.ndarray, SpringPlanes]:
+    """For ``fine_hyperelastic(release_hilum=True)``: the load (3n,) mN with the anchor's reaction
+    on the fixed nodes (their neo-Hookean internal force at ``displacement`` (n, 3) mm, F (m, 3, 3)
+    its deformation gradients, in place of the coarse load there), and the tethers: three axis
+    springs per fixed node to its position there (LPS mm), of stiffness tether * vertex area."""
+    fixed = regions.fixed_nodes
+    forces = mechanics.neo_hookean_forces(mesh, gradients, F, np.linalg.inv(F), np.log(mechanics.determinant(F)),
+                                          lam, mu, volumes)
+    dofs = mechanics.node_dofs(fixed)
+    load = load.copy()
+    load[dofs] = forces[dofs]
+    areas = vertex_areas(mesh.points, regions.facets)[fixed]
+    normals = np.tile(np.eye(3), (len(fixed), 1))
+    positions = np.repeat(mesh.points[fixed] + displacement[fixed], 3, axis=0)
+    return load, SpringPlanes(np.repeat(fixed, 3), normals, np.einsum("ij,ij->i", normals, positions),
+                              np.repeat(tether_kpa_per_mm * areas, 3))

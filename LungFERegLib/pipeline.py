@@ -40,8 +40,11 @@ ProgressCallback = Callable[[float, str], None]
 FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image")
 #: "fixed": the airways/hilum region has u = 0 (the paper's). "translate": each lung, its hilum
 #: with it, may also translate rigidly, fitted with the loads (fitting.translation_modes); for scans
-#: whose airways are not at the same place, e.g. per-phase pre-aligned data sets.
-HILUM_MODES = ("fixed", "translate")
+#: whose airways are not at the same place, e.g. per-phase pre-aligned data sets. "deform": as
+#: translate in the coarse fit, then the hyperelastic step releases the hilum, which follows the
+#: surface springs like the rest of the boundary (fitting.fine_hyperelastic(release_hilum=True)),
+#: for scans whose hilum is not a rigidly moved copy of the EE one; needs --fine hyperelastic.
+HILUM_MODES = ("fixed", "translate", "deform")
 #: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
 #: compressible neo-Hookean Cauchy stress, for large strains; after a surface-driven fine step the
 #: interior is first re-solved with that model from the fitted boundary displacement (Newton from
@@ -68,7 +71,7 @@ class RegistrationOptions:
     # level-set smoothing of the masks; None: half the mesh size (gmsh: the surface size)
     smoothing_mm: float | None = None
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
-    hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, or each lung may shift
+    hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, each lung may shift, or also deform
     fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
     # regional stiffness: ((label, E kPa), ...) for the labels of the stiffness label map given to
     # register(); tets elsewhere keep youngs_modulus_kpa
@@ -93,7 +96,7 @@ class RegistrationOptions:
         if self.solver not in ("auto", "direct", "amg"):
             raise InputError(f"unknown solver {self.solver!r}; choose auto, direct or amg")
         if self.hilum not in HILUM_MODES:
-            raise InputError(f"unknown hilum mode {self.hilum!r}; choose {' or '.join(HILUM_MODES)}")
+            raise InputError(f"unknown hilum mode {self.hilum!r}; choose {', '.join(HILUM_MODES)}")
         if self.material not in MATERIALS:
             raise InputError(f"unknown material {self.material!r}; choose {' or '.join(MATERIALS)}")
         if self.load_basis not in ("regional", "paper"):
@@ -284,7 +287,7 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
     if method == "pressure-field":
         return fitting.fine_pressure_field(solver, mesh, boundary, surf, target, coarse,
                                            spacing_mm=_field_spacing(options, size, length),
-                                           shifts=options.hilum == "translate", progress=progress)
+                                           shifts=options.hilum != "fixed", progress=progress)
     if method == "springs":
         return fitting.fine_springs(stiffness, mesh, boundary, surf, target, coarse, coarse_load,
                                     stiffness_kpa_per_mm=E / size, method=options.solver)
@@ -292,7 +295,8 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
         return fitting.fine_hyperelastic(mesh, boundary, surf, target, coarse, coarse_load, stiffness_E,
                                          options.poisson_ratio, stiffness_kpa_per_mm=E / size,
                                          iterations=options.hyperelastic_iterations or fitting.HYPERELASTIC_ITERATIONS,
-                                         method=options.solver, progress=progress)
+                                         method=options.solver, progress=progress,
+                                         release_hilum=options.hilum == "deform")
     if method == "displacement":
         return fitting.fine_displacement(stiffness, mesh, boundary, surf, target, coarse,
                                          smoothing_mm=2.0 * size, method=options.solver)
@@ -513,6 +517,9 @@ def register(
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
+    if options.hilum == "deform" and options.fine != "hyperelastic":
+        raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step, but the fine "
+                         f"step is '{options.fine}': use --fine hyperelastic, or --hilum translate")
     if options.hyperelastic_iterations is not None and options.fine != "hyperelastic":
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
@@ -563,7 +570,7 @@ def register(
 
     stages.start("coarse_fit")
     patterns = fitting.region_load_patterns(mesh, boundary, options.load_basis)
-    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target, shifts=options.hilum == "translate",
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target, shifts=options.hilum != "fixed",
                                progress=stages.sub)
     coarse_load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
 

@@ -85,7 +85,7 @@ def test_every_run_option_has_help_with_units():
         assert action.help and len(action.help) > 10, name
     assert "mm" in options["mesh_size"].help and "kPa" in options["E"].help and "0.5" in options["nu"].help
     assert options["nu"].default == 0.3 and options["fine"].default == "auto"
-    assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate")
+    assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate", "deform")
 
 
 def test_hilum_field_spacing_and_material_options_reach_the_registration_options():
@@ -95,6 +95,9 @@ def test_hilum_field_spacing_and_material_options_reach_the_registration_options
                                       "--field-spacing", "12.5", "--material", "neo-hookean"])
     assert _options_from(args).hilum == "translate" and _options_from(args).field_spacing_mm == 12.5
     assert _options_from(args).material == "neo-hookean"
+    deform = build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o", "--hilum", "deform",
+                                        "--fine", "hyperelastic"])
+    assert _options_from(deform).hilum == "deform"
     assert _options_from(build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o"])).field_spacing_mm is None
 
 

@@ -14,7 +14,7 @@ import pytest
 from LungFERegLib import accuracy, mechanics, meshing, phantom, pipeline, regions, resample
 from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry, lps_to_ras_points, lps_to_ras_tensor_components
 from LungFERegLib.io import InputError
-from LungFERegLib.mesh import TetMesh, facet_normals
+from LungFERegLib.mesh import TetMesh, facet_normals, node_components
 from LungFERegLib.pipeline import Cancelled, RegistrationOptions
 from LungFERegLib.strain import strain_measures
 
@@ -525,6 +525,32 @@ def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
                                fixed_mask=case.fixed_mask)
     assert len(result.summary["loads"]["fine_info"]["line_search_steps"]) == 5
     assert result.summary["options"]["hyperelastic_iterations"] == 5
+
+
+def test_hilum_deform_releases_the_hilum_in_the_hyperelastic_step_only(cases):
+    """--hilum deform: the coarse fit shifts each lung (as translate), the hyperelastic step then
+    moves the hilum nodes too, and the summary says how far; with any other fine step it is
+    refused, naming the fix."""
+    case = cases("lps")
+    with pytest.raises(InputError, match="--hilum deform .* fine step is 'springs': use --fine hyperelastic"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=3.0, fine="springs", hilum="deform"))
+    with pytest.raises(InputError, match="unknown hilum mode 'loose'; choose fixed, translate, deform"):
+        RegistrationOptions(hilum="loose").validated()
+    result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                               RegistrationOptions(mesh_size_mm=3.0, fine="hyperelastic", hilum="deform",
+                                                   hyperelastic_iterations=5), fixed_mask=case.fixed_mask)
+    info = result.summary["loads"]["fine_info"]
+    assert result.summary["options"]["hilum"] == "deform" and info["hilum_released"]
+    shifts = result.summary["loads"]["hilum_shift_mm"]  # the coarse fit's translation of each lung
+    assert set(shifts) == {"lung0", "lung1"}
+    hilum_nodes = np.unique(result.facets[result.facet_regions == regions.FIXED])
+    _, lung = node_components(result.ee_mesh.n_nodes, result.ee_mesh.tets)
+    shift = np.array([shifts[f"lung{c}"] for c in lung[hilum_nodes]])
+    moved = np.linalg.norm(result.displacement[hilum_nodes] - shift, axis=1)
+    assert moved.max() > 0.05  # not the translation alone
+    np.testing.assert_allclose(info["hilum_motion_mm"]["max"], moved.max(), rtol=1e-9)
+    assert result.summary["mesh"]["inverted_elements"] == 0
 
 
 def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(cases):

@@ -305,11 +305,12 @@ def test_fit_recovers_loads_and_a_shift_of_each_lung():
     assert field.rms_residual_mm <= 1.05 * shifted.rms_residual_mm
 
 
-@pytest.mark.parametrize("step", ["springs", "hyperelastic", "displacement"])
+@pytest.mark.parametrize("step", ["springs", "hyperelastic", "hyperelastic-released", "displacement"])
 def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case, step):
     """The EI lung is the EE lung translated. Starting from that translation (the coarse fit with
     shifts), the springs, the hyperelastic and the prescribed-displacement steps must keep the
-    hilum there, and, since nothing is left to fit, leave the lung rigid: no strain."""
+    hilum there, and, since nothing is left to fit, leave the lung rigid: no strain. A released
+    hilum too: the shifted state is balanced (no reaction, no spring pulls), so it stays put."""
     mesh, facets, labelled, _, _ = fitted_case
     t = np.array([2.0, -1.0, 3.0])
     nodes = np.unique(facets)
@@ -321,13 +322,13 @@ def test_fine_steps_keep_a_shifted_hilum_where_the_coarse_fit_put_it(fitted_case
     if step == "springs":
         result = fitting.fine_springs(stiffness, mesh, labelled, surf, target, coarse, np.zeros(3 * mesh.n_nodes),
                                       stiffness_kpa_per_mm=1.0 / 3.0)
-    elif step == "hyperelastic":
+    elif step.startswith("hyperelastic"):
         result = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, np.zeros(3 * mesh.n_nodes), 1.0, 0.3,
-                                           stiffness_kpa_per_mm=1.0 / 3.0)
+                                           stiffness_kpa_per_mm=1.0 / 3.0, release_hilum=step.endswith("released"))
     else:
         result = fitting.fine_displacement(stiffness, mesh, labelled, surf, target, coarse, smoothing_mm=6.0)
     np.testing.assert_allclose(result.displacement[labelled.fixed_nodes], np.broadcast_to(t, (len(labelled.fixed_nodes), 3)),
-                               atol=1e-9)
+                               atol=1e-9 if not step.endswith("released") else 1e-3)
     gradient = mechanics.displacement_gradient(mesh, result.displacement)
     assert np.abs(gradient).max() < 0.02
 
@@ -411,3 +412,39 @@ def test_hyperelastic_fit_refuses_a_coarse_fit_that_already_inverts_elements(fit
     with pytest.raises(InputError, match="coarse fit already inverts 4096 elements.*--surface-mesh-size"):
         fitting.fine_hyperelastic(mesh, labelled, fitting.surface_nodes(mesh, labelled), target, coarse,
                                   np.zeros(3 * mesh.n_nodes), 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
+
+
+def test_a_released_hilum_follows_an_ei_hilum_that_is_no_shifted_copy(fitted_case):
+    """The EI surface is the EE ellipsoid inflated by 10 % with its hilum region pushed 4 mm further
+    out (the EI hilum is not a moved copy of the EE one, as on the real scans). Held fixed, the hilum
+    stays off it; released (``release_hilum``), it carries the coarse reaction as a load, follows
+    the surface springs, reports how far it moved and inverts no element (measured: hilum nodes at
+    most 4.8 mm from the EI surface held, 0.6 mm released; boundary mean 0.25 -> 0.06 mm; the hilum
+    moved 3.3 mm on average)."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    nodes = np.unique(facets)
+    triangles = np.searchsorted(nodes, facets)
+    points = mesh.points[nodes]
+    normals = surfaces.vertex_normals(points, triangles)
+    centre = mesh.points[labelled.fixed_nodes].mean(axis=0)
+    dent = 4.0 * np.exp(-np.sum((points - centre) ** 2, axis=1) / (2 * 6.0**2))
+    target = fitting.target_surface(1.1 * points + dent[:, None] * normals, triangles, max_edge_mm=1.0)
+    surf = fitting.surface_nodes(mesh, labelled)
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
+    load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+    held, released = (fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3,
+                                                stiffness_kpa_per_mm=1 / 3, release_hilum=release)
+                      for release in (False, True))
+
+    def off_surface(result, which):  # distance (mm) of boundary nodes to the EI tangent plane nearest them
+        x = mesh.points[which] + result.displacement[which]
+        _, nearest = target.tree.query(x)
+        return np.abs(np.einsum("ij,ij->i", target.normals[nearest], x - target.points[nearest]))
+
+    hilum = labelled.fixed_nodes
+    assert off_surface(held, hilum).min() > 2.0
+    assert off_surface(released, hilum).max() < 0.25 * off_surface(held, hilum).max()
+    assert off_surface(released, nodes).mean() < 0.6 * off_surface(held, nodes).mean()
+    assert fitting.inverted_elements(mesh, released.displacement) == 0
+    assert not held.info["hilum_released"] and "hilum_motion_mm" not in held.info
+    assert released.info["hilum_released"] and released.info["hilum_motion_mm"]["mean"] > 1.0

@@ -106,7 +106,7 @@ def test_bound_widgets_match_parameter_types():
     """Each SlicerParameterName names a parameter whose type the widget's connector accepts
     (parameterNodeWrapper picks connectors by exact widget class and unannotated type)."""
     annotations = _parameter_annotations()
-    enums = {"FineMethod", "Solver", "Material", "Mesher"}
+    enums = {"FineMethod", "Solver", "Material", "Mesher", "Hilum"}
     accepted = {"QDoubleSpinBox": {"float"}, "QSpinBox": {"int"}, "QCheckBox": {"bool"}, "QLineEdit": {"str"},
                 "QComboBox": enums}  # Slicer's guiConnectors: QSliderOrSpinBoxToIntConnector takes int
     bound = {}
@@ -140,6 +140,9 @@ def test_enum_values_match_the_library():
     materials = next(n for n in pipeline.body if isinstance(n, ast.Assign)
                      and getattr(n.targets[0], "id", None) == "MATERIALS")
     assert sorted(_enum_values("Material")) == sorted(ast.literal_eval(materials.value))
+    hilum_modes = next(n for n in pipeline.body if isinstance(n, ast.Assign)
+                       and getattr(n.targets[0], "id", None) == "HILUM_MODES")
+    assert sorted(_enum_values("Hilum")) == sorted(ast.literal_eval(hilum_modes.value))
     meshing = ast.parse((LIBRARY / "meshing.py").read_text())
     meshers = next(n for n in meshing.body if isinstance(n, ast.Assign)
                    and getattr(n.targets[0], "id", None) == "MESHERS")

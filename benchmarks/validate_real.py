@@ -13,7 +13,7 @@ SimpleITK B-spline registration and, when its binaries exist, NiftyReg ``reg_f3d
 checked against the data README.
 
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
-[--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,hyperelastic+shift,none]
+[--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,hyperelastic+shift,hyperelastic+deform,none]
 [--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh [--surface-mesh-size MM]]
 [--hyperelastic-iterations N] [--no-niftyreg]
 [--reuse] [--report PATH.md]``. Expensive results are cached in --out and reused with --reuse.
@@ -46,7 +46,7 @@ import machine_info  # noqa: E402
 
 from LungFERegLib import cli, distance, masks, mesh_io, meshing  # noqa: E402
 from LungFERegLib.io import InputError, geometry_of, read_image, read_mask  # noqa: E402
-from LungFERegLib.pipeline import RegistrationOptions  # noqa: E402
+from LungFERegLib.pipeline import FINE_METHODS, RegistrationOptions  # noqa: E402
 from LungFERegLib.registration_fields import field_strain  # noqa: E402
 from LungFERegLib.resample import sample_field  # noqa: E402
 
@@ -60,6 +60,7 @@ SDM_CLAMP_MM = 40.0  # signed distances are clipped to +-40 mm: the far field ca
 CROP_MARGIN_MM = 20.0
 BSPLINE_MESH, BSPLINE_SCALES = 3, (1, 2, 4)  # control grid 3 -> 6 -> 12 per image axis
 COMMANDS: list[str] = []
+HILUM_SUFFIXES = {"": "fixed", "shift": "translate", "deform": "deform"}  # "--fine springs+shift" etc.
 
 
 def log(message: str) -> None:
@@ -126,11 +127,11 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
            mesher: str = "stuffing", surface_size_mm: float | None = None,
            hyperelastic_iterations: int | None = None) -> dict:
     """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options.
-    fine: a fine method, with "+shift" appended for ``--hilum translate``. mesher, surface_size_mm,
+    fine: a fine method, with "+shift" appended for ``--hilum translate`` or "+deform" for ``--hilum
+    deform``. mesher, surface_size_mm,
     hyperelastic_iterations: ``--mesher``, ``--surface-mesh-size``, ``--hyperelastic-iterations``
     (the last only for the hyperelastic step)."""
-    fine, shift = fine.removesuffix("+shift"), fine.endswith("+shift")
-    hilum = "translate" if shift else "fixed"
+    fine, hilum = fine.partition("+")[0], HILUM_SUFFIXES[fine.partition("+")[2]]
     record = out / "validation_run.json"
     if reuse and record.exists() and (out / "displacement.nii.gz").exists():
         COMMANDS.append(json.loads(record.read_text())["command"] + "   # reused")
@@ -145,7 +146,7 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
                                   surface_mesh_size_mm=surface_size_mm,
                                   hyperelastic_iterations=iterations).validated()
     command = (f"lungfereg run --ee {ee} --ei {ei} --out {out} --fine {fine}"
-               + (" --hilum translate" if shift else "") + (f" --mesher {mesher}" if mesher != "stuffing" else "")
+               + (f" --hilum {hilum}" if hilum != "fixed" else "") + (f" --mesher {mesher}" if mesher != "stuffing" else "")
                + (f" --surface-mesh-size {surface_size_mm:g}" if surface_size_mm else "")
                + (f" --hyperelastic-iterations {iterations}" if iterations else "")
                + (f" --mesh-size {size:.4f}" if size else "") + " --overwrite")
@@ -632,7 +633,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default="n25,copd1,copd2,copd3", help="comma-separated subset of "
                         + ",".join(CASES))
     parser.add_argument("--fine", default="pressure-field,pressure-field+shift,springs,hyperelastic+shift,none",
-                        help="comma-separated fine methods, '+shift' appended for --hilum translate (default "
+                        help="comma-separated fine methods, '+shift' appended for --hilum translate, '+deform' "
+                             "for --hilum deform (hyperelastic only) (default "
                              "pressure-field,pressure-field+shift,springs,hyperelastic+shift,none; pressure-field "
                              "is the masks-only library default)")
     parser.add_argument("--fine-mesh-tets", type=int, default=None,
@@ -654,6 +656,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "validate_real.md")
     args = parser.parse_args(argv)
     args.fine = [f.strip() for f in args.fine.split(",") if f.strip()]
+    bad = [f for f in args.fine if f.partition("+")[0] not in FINE_METHODS or f.partition("+")[2] not in HILUM_SUFFIXES]
+    if bad:
+        parser.error(f"unknown fine method(s) {bad}: a fine method of {', '.join(FINE_METHODS)}, optionally with "
+                     "+shift or +deform")
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
     args.fine_mesh_cases = [c.strip() for c in args.fine_mesh_cases.split(",")]
     args.floor_sizes = [float(v) for v in args.floor_sizes.split(",") if v.strip()]
