@@ -448,3 +448,6 @@ def test_a_released_hilum_follows_an_ei_hilum_that_is_no_shifted_copy(fitted_cas
     assert fitting.inverted_elements(mesh, released.displacement) == 0
     assert not held.info["hilum_released"] and "hilum_motion_mm" not in held.info
     assert released.info["hilum_released"] and released.info["hilum_motion_mm"]["mean"] > 1.0
+    amg = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3,
+                                    release_hilum=True, method="amg")  # no Dirichlet dofs left: the tethers hold
+    np.testing.assert_allclose(amg.displacement, released.displacement, atol=1e-3)

@@ -228,8 +228,15 @@ def short_metrics(interior: dict) -> dict:
 # One phantom
 # --------------------------------------------------------------------------------------------
 
+HILUM_SUFFIXES = {"": "fixed", "shift": "translate", "deform": "deform"}  # "hyperelastic+deform": --hilum deform
+
+
 def run_method(case: phantom.Phantom, method: str, mesh_size: float | None) -> pipeline.RegistrationResult:
-    options = pipeline.RegistrationOptions(mesh_size_mm=mesh_size, fine=method, allow_inverted=True)
+    """``pipeline.register`` on one phantom; method: a fine method, optionally with "+shift" or
+    "+deform" (``--hilum translate`` / ``deform``)."""
+    method, _, suffix = method.partition("+")
+    options = pipeline.RegistrationOptions(mesh_size_mm=mesh_size, fine=method, allow_inverted=True,
+                                           hilum=HILUM_SUFFIXES[suffix])
     image = method in ("image", "auto")  # "auto" is "image" when both CTs are given
     return pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry, options,
                              fixed_mask=case.fixed_mask, reference_geometry=case.geometry,
@@ -734,7 +741,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", default=None, help="explicit SEED:DIR list, e.g. 0:lps,0:oblique")
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                         help=f"comma-separated fine methods (default {','.join(DEFAULT_METHODS)}; 'auto' is "
-                             "run with the CTs, i.e. as image)")
+                             "run with the CTs, i.e. as image; '+shift' / '+deform' appended: --hilum translate / "
+                             "deform)")
     parser.add_argument("--mesh-size", type=float, default=None, metavar="MM", help="mesh size (default: automatic)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results", help="output folder")
     parser.add_argument("--oracle-nu", default="0.1,0.45",
@@ -746,7 +754,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in pipeline.FINE_METHODS]
+    unknown = [m for m in methods if m.partition("+")[0] not in pipeline.FINE_METHODS
+               or m.partition("+")[2] not in HILUM_SUFFIXES]
     if unknown:
         parser.error(f"unknown method(s) {unknown}; choose from {pipeline.FINE_METHODS}")
     if args.from_json is not None:

@@ -310,7 +310,9 @@ def hausdorff_split(out: Path) -> dict:
     """Where the node-set Hausdorff distance of one run comes from, read from its output files:
     the forward part (predicted EI boundary nodes -> nearest true-EI surface vertex) and the
     backward part (true-EI vertices -> nearest predicted node), each with the boundary region
-    of the predicted node where it is attained, and the region's share of the worst 1 % of nodes."""
+    of the predicted node where it is attained, and the region's share of the worst 1 % of nodes;
+    and how much of each side is farther than the 2 % bar (of the length the run normalised by):
+    the Hausdorff distance is one point, these say whether a few points or a whole region miss."""
     from scipy.spatial import cKDTree
 
     from LungFERegLib.regions import REGION_NAMES
@@ -325,7 +327,10 @@ def hausdorff_split(out: Path) -> dict:
     backward, nearest = cKDTree(predicted).query(ei_points)
     worst = np.argsort(forward)[-max(1, len(forward) // 100):]
     names, counts = np.unique(node_region[worst], return_counts=True)
-    return {"forward_mm": float(forward.max()), "forward_region": REGION_NAMES[int(node_region[forward.argmax()])],
+    bar_mm = 0.02 * json.loads((out / "summary.json").read_text())["surface_error"]["characteristic_length_mm"]
+    return {"bar_mm": bar_mm, "forward_beyond_bar_percent": float(100.0 * np.mean(forward > bar_mm)),
+            "backward_beyond_bar_percent": float(100.0 * np.mean(backward > bar_mm)),
+            "forward_mm": float(forward.max()), "forward_region": REGION_NAMES[int(node_region[forward.argmax()])],
             "backward_mm": float(backward.max()),
             "backward_region": REGION_NAMES[int(node_region[nearest[backward.argmax()]])],
             "worst_1pct_forward_regions": {REGION_NAMES[int(k)]: int(c) for k, c in zip(names, counts)}}
@@ -547,15 +552,19 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
     L += ["", "Where the Hausdorff distance comes from (node sets, from each run's surface_error.vtp, "
           "boundary_regions.vtp and surface_ei.vtp): forward = predicted EI boundary node -> nearest true-EI "
           "vertex, backward = true-EI vertex -> nearest predicted node, with the region of the predicted node; "
-          "last column: regions of the worst 1 % of forward distances.", "",
-          "| case | fine | forward max (mm) | at | backward max (mm) | at | worst 1 % forward |", "|---|---|---|---|---|---|---|"]
+          "regions of the worst 1 % of forward distances; last columns: the share of predicted nodes (forward) "
+          "and of true-EI vertices (backward) farther than the 2 % bar.", "",
+          "| case | fine | forward max (mm) | at | backward max (mm) | at | worst 1 % forward | 2 % bar (mm) | "
+          "beyond it: forward / backward (%) |", "|---|---|---|---|---|---|---|---|---|"]
     for name, case in cases.items():
         for label, run in case["runs"].items():
             h = run.get("hausdorff_split")
             if h:
                 share = ", ".join(f"{k} {v}" for k, v in h["worst_1pct_forward_regions"].items())
+                beyond = (f"{h['bar_mm']:.1f} | {h['forward_beyond_bar_percent']:.3f} / "
+                          f"{h['backward_beyond_bar_percent']:.3f}" if "bar_mm" in h else " | ")
                 L.append(f"| {name} | {label} | {h['forward_mm']:.1f} | {h['forward_region']} | {h['backward_mm']:.1f} | "
-                         f"{h['backward_region']} | {share} |")
+                         f"{h['backward_region']} | {share} | {beyond} |")
     L += ["", "What the mesh size allows (`distance.mesh_hausdorff_floor`): the EI mask meshed by the same "
           "mesher with the run's lattice spacing h, its boundary nodes against the true EI surface: a perfect "
           "fit on a mesh of this size still has this node-set Hausdorff distance, because the lattice cannot "
