@@ -194,6 +194,7 @@ class LungFERegParameterNode:
     material: Material = Material.LINEAR
     fieldSpacingMm: Annotated[float, WithinRange(0.0, 500.0)] = 0.0
     hyperelasticIterations: Annotated[int, WithinRange(0, 100)] = 0
+    hyperelasticFarPower: Annotated[float, WithinRange(0.0, 8.0)] = 0.0
     stiffnessMap: vtkMRMLLabelMapVolumeNode
     regionalModuli: str = ""
     solver: Solver = Solver.AUTO
@@ -525,6 +526,7 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             regional_moduli_kpa=regionalModuli,
             hyperelastic_iterations=slicer_adapter.hyperelastic_iterations_from_gui(p.hyperelasticIterations,
                                                                                     p.fineMethod.value),
+            hyperelastic_far_power=p.hyperelasticFarPower,
         )
         return self.process(
             p.eeSegmentation, p.eeSegmentId, p.eiSegmentation, p.eiSegmentId, p.referenceVolume,
@@ -956,20 +958,21 @@ class LungFERegTest(ScriptedLoadableModuleTest):
         self.delayDisplay("Graded mesher test passed")
 
     def test_LungFERegParameterNodeHyperelastic(self):
-        """The hyperelastic fine step from the parameter node, with the hilum free to deform: it
-        fits the surface closer than the coarse fit, inverts no element, reports the neo-Hookean
-        stress and how far the released hilum moved."""
+        """The hyperelastic fine step from the parameter node, with the hilum free to deform and the
+        far points weighted: it fits the surface closer than the coarse fit, inverts no element,
+        reports the neo-Hookean stress and how far the released hilum moved."""
         self.delayDisplay("Hyperelastic fine step from the parameter node")
         self._ensureDependencies()
         logic = LungFERegLogic()
         p, _ = self._phantomParameterNode(logic)
         p.meshSizeMm, p.fineMethod, p.greenLagrange = 3.0, FineMethod.HYPERELASTIC, False
-        p.hyperelasticIterations, p.hilum = 6, Hilum.DEFORM
+        p.hyperelasticIterations, p.hilum, p.hyperelasticFarPower = 6, Hilum.DEFORM, 4.0
         p.createModels = p.createTransform = False
         summary = logic.processParameterNode(p)["result"].summary
         self.assertEqual(len(summary["loads"]["fine_info"]["line_search_steps"]), 6)
         self.assertEqual(summary["options"]["hilum"], "deform")
         self.assertTrue(summary["loads"]["fine_info"]["hilum_released"])
+        self.assertEqual(summary["loads"]["fine_info"]["far_power"], 4.0)
         self.assertGreater(summary["loads"]["fine_info"]["hilum_motion_mm"]["max"], 0.0)
         self.assertEqual(summary["options"]["fine"], "hyperelastic")
         self.assertEqual(summary["options"]["material"], "neo-hookean")

@@ -66,7 +66,8 @@ def _options_from(args: argparse.Namespace):
                                regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
                                field_spacing_mm=args.field_spacing, material=args.material,
                                mesher=args.mesher, surface_mesh_size_mm=args.surface_mesh_size,
-                               hyperelastic_iterations=args.hyperelastic_iterations).validated()
+                               hyperelastic_iterations=args.hyperelastic_iterations,
+                               hyperelastic_far_power=args.hyperelastic_far_power).validated()
 
 
 def run_case(ee: Path, ei: Path, out: Path, options, ct: Path | None = None, fixed: Path | None = None,
@@ -225,6 +226,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
                    help="hyperelastic step: Newton iterations, the first four with forward springs only "
                         "(default 10; more fit closer, each costs about one factorisation)")
+    p.add_argument("--hyperelastic-far-power", type=float, default=0.0, metavar="P",
+                   help="hyperelastic step: EI surface points farther than one boundary edge (mm) from the "
+                        "predicted surface pull (distance / edge)^P times harder, so the fit chases its worst "
+                        "points, the Hausdorff distance (default 0: all alike; 4 on the real scans, see README)")
     p.add_argument("--solver", choices=("auto", "direct", "amg"), default="auto",
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",

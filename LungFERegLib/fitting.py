@@ -507,7 +507,8 @@ class SpringPlanes:
 
 def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree,
                   forward_weights: np.ndarray, backward_weights: np.ndarray | None = None,
-                  fixed_positions: np.ndarray | None = None, fixed_reach_mm: float = np.inf) -> SpringPlanes:
+                  fixed_positions: np.ndarray | None = None, fixed_reach_mm: float = np.inf,
+                  far_power: float = 0.0, far_scale_mm: float = 1.0) -> SpringPlanes:
     """The springs of the current correspondences, surface positions (b, 3) LPS mm of ``surf``:
     forward, each surface node to the tangent plane of its nearest EI vertex (weights (b,) mN/mm);
     with ``backward_weights`` (p,) also backward, each EI vertex's tangent plane pulling the surface
@@ -517,21 +518,24 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
     boundary nodes (``fixed_positions`` (f, 3) LPS mm) than to any surface node, and within
     ``fixed_reach_mm`` of it, pull nothing: the hilum already matches them, and pulling its free
     neighbours onto it would only distort the lung around it. EI vertices farther away pull their
-    nearest free node even when a fixed node is nearer: no fixed node can reach them."""
+    nearest free node even when a fixed node is nearer: no fixed node can reach them.
+    far_power p > 0: an EI vertex at distance d > ``far_scale_mm`` from the node it pulls pulls
+    (d / far_scale_mm)^p times harder, so that the worst-fitted points (the Hausdorff distance),
+    not only the mean, drive the fit (an iteratively reweighted step toward the energy d^(2 + p))."""
     _, nearest = tree.query(positions)
     normals, points, nodes, weights = target.normals[nearest], target.points[nearest], surf.nodes, forward_weights
     if backward_weights is not None:
         fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
-        _, pulled = cKDTree(positions).query(target.points)
+        to_free, pulled = cKDTree(positions).query(target.points)
         free = np.ones(len(target.points), bool)
         if len(fixed):
             to_fixed, _ = cKDTree(fixed).query(target.points)
-            to_free = np.linalg.norm(target.points - positions[pulled], axis=1)
             free = ~((to_fixed < to_free) & (to_fixed <= fixed_reach_mm))
+        backward = np.asarray(backward_weights, dtype=float) * np.maximum(1.0, to_free / far_scale_mm) ** far_power
         normals = np.vstack([normals, target.normals[free]])
         points = np.vstack([points, target.points[free]])
         nodes = np.concatenate([nodes, surf.nodes[pulled[free]]])
-        weights = np.concatenate([weights, np.asarray(backward_weights, dtype=float)[free]])
+        weights = np.concatenate([weights, backward[free]])
     return SpringPlanes(nodes, normals, np.einsum("ij,ij->i", normals, points), np.asarray(weights, dtype=float))
 
 
@@ -588,7 +592,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                       stiffness_kpa_per_mm: float, iterations: int = HYPERELASTIC_ITERATIONS,
                       forward_iterations: int = HYPERELASTIC_FORWARD,
                       method: str = "auto", progress: Progress | None = None,
-                      release_hilum: bool = False) -> FitResult:
+                      release_hilum: bool = False, far_power: float = 0.0) -> FitResult:
     """Sliding springs on the compressible neo-Hookean model: minimise
 
         Pi(u) = W(u) - f'u + sum_c k_c / 2 (n_c . (X_c + u_c) - d_c)^2
@@ -613,6 +617,10 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     there, and tether springs of ``HILUM_TETHER`` times the spring stiffness hold them, in all
     three directions, to their coarse positions, so the lung keeps no rigid-body freedom. For
     scans whose hilum is not a rigidly moved copy of the EE one.
+
+    far_power: the backward springs of EI vertices farther than the median boundary edge from the
+    surface are stiffened by (distance / edge)^far_power (``spring_planes``), so that the fit
+    chases its worst points (the Hausdorff distance); 0 (default): all alike.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
     n_inverted = inverted_elements(mesh, coarse.displacement)
@@ -653,7 +661,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         x = mesh.points + u
         backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
         planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
-                               fixed_positions=x[anchored], fixed_reach_mm=spacing)
+                               fixed_positions=x[anchored], fixed_reach_mm=spacing, far_power=far_power,
+                               far_scale_mm=spacing)
         F = deformation(u)
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
@@ -681,7 +690,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         if step == 0.0 and backward is not None:
             break  # no descent along the Newton direction: the correspondences no longer change
     info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
-            "line_search_steps": steps, "hilum_released": bool(release_hilum)}
+            "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power)}
     if release_hilum:  # how far the released hilum left its coarse position
         moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}

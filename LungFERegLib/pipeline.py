@@ -86,6 +86,9 @@ class RegistrationOptions:
     surface_mesh_size_mm: float | None = None
     # hyperelastic step: Newton iterations (the first four with forward springs only); None: 10
     hyperelastic_iterations: int | None = None
+    # hyperelastic step: backward springs of EI points d > one boundary edge e from the surface pull
+    # (d / e)^p times harder, so the fit chases its worst points (Hausdorff); 0: all alike
+    hyperelastic_far_power: float = 0.0
 
     def validated(self) -> "RegistrationOptions":
         """Self, after checking every value; raises InputError naming the bad one."""
@@ -114,6 +117,9 @@ class RegistrationOptions:
         if iterations is not None and not (float(iterations).is_integer() and iterations > forward):
             raise InputError(f"--hyperelastic-iterations must be a whole number above {forward} (the "
                              f"forward-only iterations it starts with), got {iterations}")
+        if not (np.isfinite(self.hyperelastic_far_power) and 0 <= self.hyperelastic_far_power <= 8):
+            raise InputError(f"--hyperelastic-far-power must be a number from 0 (off) to 8, got "
+                             f"{self.hyperelastic_far_power}")
         mechanics_check(self.youngs_modulus_kpa, self.poisson_ratio)
         labels = [label for label, _ in self.regional_moduli_kpa]
         if len(set(labels)) != len(labels):
@@ -296,7 +302,8 @@ def _fine_step(options, mesh, boundary, surf, target, coarse, coarse_load, solve
                                          options.poisson_ratio, stiffness_kpa_per_mm=E / size,
                                          iterations=options.hyperelastic_iterations or fitting.HYPERELASTIC_ITERATIONS,
                                          method=options.solver, progress=progress,
-                                         release_hilum=options.hilum == "deform")
+                                         release_hilum=options.hilum == "deform",
+                                         far_power=options.hyperelastic_far_power)
     if method == "displacement":
         return fitting.fine_displacement(stiffness, mesh, boundary, surf, target, coarse,
                                          smoothing_mm=2.0 * size, method=options.solver)
@@ -517,6 +524,9 @@ def register(
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
+    if options.hyperelastic_far_power and options.fine != "hyperelastic":
+        raise InputError(f"--hyperelastic-far-power weights the hyperelastic step's springs, but the fine step is "
+                         f"'{options.fine}'; drop it or use --fine hyperelastic")
     if options.hilum == "deform" and options.fine != "hyperelastic":
         raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step, but the fine "
                          f"step is '{options.fine}': use --fine hyperelastic, or --hilum translate")
@@ -641,7 +651,8 @@ def register(
                     "regional_E_kPa": regional, "material": options.material, "material_info": material_info,
                     "field_spacing_mm": options.field_spacing_mm, "mesher": options.mesher,
                     "surface_mesh_size_mm": surface_size,
-                    "hyperelastic_iterations": options.hyperelastic_iterations},
+                    "hyperelastic_iterations": options.hyperelastic_iterations,
+                    "hyperelastic_far_power": options.hyperelastic_far_power},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
                   "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},

@@ -98,6 +98,8 @@ def test_hilum_field_spacing_and_material_options_reach_the_registration_options
     deform = build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o", "--hilum", "deform",
                                         "--fine", "hyperelastic"])
     assert _options_from(deform).hilum == "deform"
+    far = build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o", "--hyperelastic-far-power", "4"])
+    assert _options_from(far).hyperelastic_far_power == 4.0
     assert _options_from(build_parser().parse_args(["run", "--ee", "a", "--ei", "b", "--out", "o"])).field_spacing_mm is None
 
 

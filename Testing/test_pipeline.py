@@ -527,6 +527,24 @@ def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
     assert result.summary["options"]["hyperelastic_iterations"] == 5
 
 
+def test_hyperelastic_far_power_is_checked_and_reaches_the_step(cases):
+    """--hyperelastic-far-power: a number from 0 to 8, refused with another fine step, recorded,
+    and handed to the step (its info says the power it used)."""
+    case = cases("lps")
+    for bad in (-1.0, 9.0, float("nan")):
+        with pytest.raises(InputError, match="--hyperelastic-far-power must be a number from 0"):
+            RegistrationOptions(fine="hyperelastic", hyperelastic_far_power=bad).validated()
+    with pytest.raises(InputError, match="far-power .* fine step is 'springs'; drop it or use --fine hyperelastic"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=3.0, fine="springs", hyperelastic_far_power=4.0))
+    result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                               RegistrationOptions(mesh_size_mm=3.0, fine="hyperelastic", hyperelastic_iterations=5,
+                                                   hyperelastic_far_power=4.0), fixed_mask=case.fixed_mask)
+    assert result.summary["options"]["hyperelastic_far_power"] == 4.0
+    assert result.summary["loads"]["fine_info"]["far_power"] == 4.0
+    assert result.summary["mesh"]["inverted_elements"] == 0
+
+
 def test_hilum_deform_releases_the_hilum_in_the_hyperelastic_step_only(cases):
     """--hilum deform: the coarse fit shifts each lung (as translate), the hyperelastic step then
     moves the hilum nodes too, and the summary says how far; with any other fine step it is

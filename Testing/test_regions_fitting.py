@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import skfem
+from scipy.spatial import cKDTree
 
 from LungFERegLib import distance, fitting, mechanics, regions, surfaces
 from LungFERegLib.io import InputError
@@ -362,6 +363,12 @@ def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_
 
     # EI points by the hilum pull nothing, unless they are beyond the fixed nodes' reach
     assert len(surf.nodes) < backward_count(np.inf) < backward_count(3.0) < backward_count(0.0) == len(planes.nodes)
+    # far_power: EI points farther than far_scale from the node they pull pull (d / scale)^p harder
+    far = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
+                                far_power=2.0, far_scale_mm=1.5)
+    d, _ = cKDTree(x[surf.nodes]).query(target.points)
+    np.testing.assert_allclose(far.weights[len(surf.nodes):], 0.2 * target.areas * np.maximum(1.0, d / 1.5) ** 2)
+    assert (d > 1.5).any() and (d < 1.5).any()
     S, r = fitting.surface_spring_system(u, surf, target, target.tree, mesh.n_nodes, spring=forward)
     planes = fitting.spring_planes(x[surf.nodes], surf, target, target.tree, forward)
     np.testing.assert_allclose(S @ u.ravel() - r, planes.gradient(x), atol=1e-9 * np.abs(r).max())
@@ -451,3 +458,34 @@ def test_a_released_hilum_follows_an_ei_hilum_that_is_no_shifted_copy(fitted_cas
     amg = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3,
                                     release_hilum=True, method="amg")  # no Dirichlet dofs left: the tethers hold
     np.testing.assert_allclose(amg.displacement, released.displacement, atol=1e-3)
+
+
+def test_far_power_pulls_the_surface_further_into_a_narrow_recess():
+    """A finer ellipsoid (32 k tets, 2.5 mm boundary edges) and an EI surface with a bump 12 mm
+    high and 3 mm wide (a recess tip): stiffening the backward springs of the far EI points
+    (``far_power`` 4) brings the predicted surface closer to the bump's tip than uniform springs,
+    with no element inverted (measured: farthest EI point 4.3 -> 3.3 mm)."""
+    mesh = ellipsoid_mesh(refine=4)
+    facets, _ = boundary_facets(mesh.tets)
+    labelled = regions.label_boundary(mesh, facets, 1.5)
+    solver = mechanics.make_solver(mechanics.assemble_stiffness(mesh, 1.0, 0.3),
+                                   mechanics.node_dofs(labelled.fixed_nodes), method="direct")
+    patterns = fitting.region_load_patterns(mesh, labelled)
+    nodes = np.unique(facets)
+    triangles = np.searchsorted(nodes, facets)
+    points = mesh.points[nodes]
+    bump = 12.0 * np.exp(-np.sum((points - [0.0, 0.0, -25.0]) ** 2, axis=1) / (2 * 3.0**2))
+    target = fitting.target_surface(1.1 * points + bump[:, None] * surfaces.vertex_normals(points, triangles),
+                                    triangles, max_edge_mm=0.7)
+    surf = fitting.surface_nodes(mesh, labelled)
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
+    load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+    uniform, boosted = (fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3,
+                                                  stiffness_kpa_per_mm=1 / 1.5, far_power=power) for power in (0, 4))
+
+    def unreached(result):  # the farthest EI point from the predicted boundary nodes, mm
+        return distance.directed_distances(target.points, mesh.points[nodes] + result.displacement[nodes]).max()
+
+    assert unreached(boosted) < 0.85 * unreached(uniform)
+    assert fitting.inverted_elements(mesh, boosted.displacement) == 0
+    assert boosted.info["far_power"] == 4.0 and uniform.info["far_power"] == 0.0

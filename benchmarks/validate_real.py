@@ -15,7 +15,7 @@ checked against the data README.
 Usage: ``.venv/bin/python benchmarks/validate_real.py [--data ../shared/data] [--out DIR]
 [--cases n25,copd1,copd2,copd3] [--fine pressure-field,pressure-field+shift,springs,hyperelastic+shift,hyperelastic+deform,none]
 [--fine-mesh-tets 200000 --fine-mesh-cases copd1] [--floor-sizes 6,4] [--mesher gmsh [--surface-mesh-size MM]]
-[--hyperelastic-iterations N] [--no-niftyreg]
+[--hyperelastic-iterations N] [--hyperelastic-far-power P] [--no-niftyreg]
 [--reuse] [--report PATH.md]``. Expensive results are cached in --out and reused with --reuse.
 Writes benchmarks/results/validate_real.md and .json (``--report``: elsewhere; the graded-mesh
 run is in validate_real_gmsh.md).
@@ -125,12 +125,12 @@ def inside_mask(mask: np.ndarray, ijk: np.ndarray) -> np.ndarray:
 
 def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, reuse: bool,
            mesher: str = "stuffing", surface_size_mm: float | None = None,
-           hyperelastic_iterations: int | None = None) -> dict:
+           hyperelastic_iterations: int | None = None, far_power: float = 0.0) -> dict:
     """``lungfereg run`` on one pair (cached in ``out``); returns summary, wall time, options.
     fine: a fine method, with "+shift" appended for ``--hilum translate`` or "+deform" for ``--hilum
     deform``. mesher, surface_size_mm,
     hyperelastic_iterations: ``--mesher``, ``--surface-mesh-size``, ``--hyperelastic-iterations``
-    (the last only for the hyperelastic step)."""
+    (the last only for the hyperelastic step); far_power: ``--hyperelastic-far-power`` (hyperelastic only)."""
     fine, hilum = fine.partition("+")[0], HILUM_SUFFIXES[fine.partition("+")[2]]
     record = out / "validation_run.json"
     if reuse and record.exists() and (out / "displacement.nii.gz").exists():
@@ -142,13 +142,15 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
     iterations = hyperelastic_iterations if fine == "hyperelastic" else None
+    power = far_power if fine == "hyperelastic" else 0.0
     options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher,
-                                  surface_mesh_size_mm=surface_size_mm,
-                                  hyperelastic_iterations=iterations).validated()
+                                  surface_mesh_size_mm=surface_size_mm, hyperelastic_iterations=iterations,
+                                  hyperelastic_far_power=power).validated()
     command = (f"lungfereg run --ee {ee} --ei {ei} --out {out} --fine {fine}"
                + (f" --hilum {hilum}" if hilum != "fixed" else "") + (f" --mesher {mesher}" if mesher != "stuffing" else "")
                + (f" --surface-mesh-size {surface_size_mm:g}" if surface_size_mm else "")
                + (f" --hyperelastic-iterations {iterations}" if iterations else "")
+               + (f" --hyperelastic-far-power {power:g}" if power else "")
                + (f" --mesh-size {size:.4f}" if size else "") + " --overwrite")
     COMMANDS.append(command)
     log(f"$ {command}")
@@ -379,7 +381,7 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
         out = args.out / name / (fine if tets is None else f"{fine}_{tets}")
         try:
             entry = fe_run(ee, ei, out, fine, tets, args.reuse, args.mesher, args.surface_mesh_size,
-                           args.hyperelastic_iterations)
+                           args.hyperelastic_iterations, args.hyperelastic_far_power)
             run = fe_metrics(entry)
             run["folder"] = str(out)
             run["hausdorff_split"] = hausdorff_split(out)
@@ -658,6 +660,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="with --mesher gmsh: the runs' --surface-mesh-size (default: a third of the mesh size)")
     parser.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
                         help="the hyperelastic runs' --hyperelastic-iterations (default 10)")
+    parser.add_argument("--hyperelastic-far-power", type=float, default=0.0, metavar="P",
+                        help="--hyperelastic-far-power of the hyperelastic runs (default 0)")
     parser.add_argument("--no-niftyreg", action="store_true", help="skip the NiftyReg baseline")
     parser.add_argument("--threads", type=int, default=2, help="reg_f3d -omp threads")
     parser.add_argument("--reuse", action="store_true", help="reuse FE runs and baselines cached in --out")
