@@ -38,7 +38,6 @@ from scipy.optimize import lsq_linear
 from scipy.spatial import cKDTree
 
 from . import mechanics
-from .io import InputError
 from .mesh import TetMesh, facet_normals, node_components, tet_signed_volumes
 from .regions import DIAPHRAGM, MEDIASTINAL, REGION_NAMES, RIB_CAGE, BoundaryRegions, surface_smoothing_weights
 from .surfaces import vertex_normals
@@ -609,7 +608,9 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     element, so every accepted state has all J > 0: unlike the linear springs, which fold the
     mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
     coarse displacement (0 unless shifted); EI vertices that a fixed node matches within the median
-    boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm.
+    boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm. A coarse
+    fit that inverts elements (the linear model can, on fine surfaces) is first scaled back toward
+    each lung's rigid motion until none is (``admissible_start``; ``info["start_scale"]``).
 
     release_hilum: the fixed nodes anchor only the coarse fit. Here they join the sliding surface:
     the force the anchor exerted on them in the coarse state (their neo-Hookean internal force
@@ -623,11 +624,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     chases its worst points (the Hausdorff distance); 0 (default): all alike.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
-    n_inverted = inverted_elements(mesh, coarse.displacement)
-    if n_inverted:
-        raise InputError(f"the coarse fit already inverts {n_inverted} elements, where the neo-Hookean model of the "
-                         "hyperelastic step is undefined (J <= 0): use a larger --mesh-size or --surface-mesh-size, "
-                         "or another fine step")
+    u, start_scale = admissible_start(mesh, regions, coarse.displacement)
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = mechanics.element_gradient_operators(mesh)
@@ -635,7 +632,6 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     load = np.asarray(coarse_load, dtype=float).ravel()
     edges = regions.facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
     spacing = float(np.median(np.linalg.norm(mesh.points[edges[:, 0]] - mesh.points[edges[:, 1]], axis=1)))
-    u = coarse.displacement.copy()
     history = [coarse.rms_residual_mm]
     steps: list[float] = []
     solver = None
@@ -648,8 +644,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     if release_hilum:
         anchored = np.zeros(0, dtype=regions.fixed_nodes.dtype)
         surf = surface_nodes(mesh, replace(regions, fixed_nodes=anchored))
-        load, tethers = _released_hilum(mesh, regions, coarse.displacement, load, deformation(u), gradients, lam, mu,
-                                        volumes, HILUM_TETHER * stiffness_kpa_per_mm)
+        load, tethers = _released_hilum(mesh, regions, u, load, deformation(u), gradients, lam, mu, volumes,
+                                        HILUM_TETHER * stiffness_kpa_per_mm)
     fixed_dofs = mechanics.node_dofs(anchored)
 
     def total_energy(v: np.ndarray, F: np.ndarray, planes: SpringPlanes) -> float:
@@ -690,11 +686,41 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         if step == 0.0 and backward is not None:
             break  # no descent along the Newton direction: the correspondences no longer change
     info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
-            "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power)}
+            "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power),
+            "start_scale": start_scale}
     if release_hilum:  # how far the released hilum left its coarse position
         moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
     return FitResult(u, {}, len(steps), history[-1], history, info)
+
+
+def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray,
+                     min_jacobian: float = 0.05) -> tuple[np.ndarray, float]:
+    """A start for the hyperelastic step where the neo-Hookean energy is defined: the coarse
+    displacement (n, 3) mm itself if it inverts no element (scale 1), else r + a (u - r) with r
+    each lung's rigid part (the mean displacement of its fixed nodes: 0, or its hilum shift) and
+    the largest a in [0, 1) (bisection, to 1/1024) at which every tet keeps J >= ``min_jacobian``.
+    The fixed nodes keep their displacement when the hilum moved rigidly. Returns (u, a)."""
+    u = np.asarray(displacement, dtype=float).reshape(-1, 3)
+    n_inverted = inverted_elements(mesh, u)
+    if not n_inverted:
+        return u.copy(), 1.0
+    _, lung = node_components(mesh.n_nodes, mesh.tets)
+    fixed = regions.fixed_nodes
+    counts = np.maximum(np.bincount(lung[fixed], minlength=lung.max() + 1), 1)[:, None]
+    rigid = (_sum_by_node(lung[fixed], u[fixed], lung.max() + 1) / counts)[lung]
+    reference = tet_signed_volumes(mesh.points, mesh.tets)
+
+    def smallest_jacobian(scale: float) -> float:
+        return float(np.min(tet_signed_volumes(mesh.points + rigid + scale * (u - rigid), mesh.tets) / reference))
+
+    low, high = 0.0, 1.0
+    for _ in range(10):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if smallest_jacobian(middle) >= min_jacobian else (low, middle)
+    log.warning("the coarse fit inverts %d elements, where the neo-Hookean model is undefined: the hyperelastic "
+                "step starts from %.3f of it (toward each lung's rigid hilum motion)", n_inverted, low)
+    return rigid + low * (u - rigid), low
 
 
 def _released_hilum(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray, load: np.ndarray,

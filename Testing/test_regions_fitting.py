@@ -407,18 +407,44 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     np.testing.assert_allclose(amg.displacement, hyper.displacement, atol=1e-3)
 
 
-def test_hyperelastic_fit_refuses_a_coarse_fit_that_already_inverts_elements(fitted_case):
-    """The neo-Hookean energy is undefined at J <= 0, so a folded start is an input error that
-    says what to change, not a NaN."""
-    mesh, facets, labelled, _, _ = fitted_case
+def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_scaled_back_until_nothing_inverts(fitted_case):
+    """The neo-Hookean energy is undefined at J <= 0, so a coarse fit that folds elements (the
+    linear model does on fine surfaces) is scaled back toward each lung's rigid hilum motion until
+    every tet keeps J >= 0.05, and the step then fits the surface as it does from a clean start
+    (measured: start scale 0.20, RMS residual 0.0587 vs 0.0588 mm from the clean start, farthest EI
+    point 4.218 mm both, at the fixed hilum; no inverted element; the hilum keeps its 3 mm shift)."""
+    mesh, facets, labelled, solver, patterns = fitted_case
     nodes = np.unique(facets)
-    target = fitting.target_surface(mesh.points[nodes], np.searchsorted(nodes, facets))
-    folded = np.zeros_like(mesh.points)
-    folded[:, 0] = -2.0 * mesh.points[:, 0]  # x -> -x: every tet inside out
-    coarse = fitting.FitResult(folded, {}, 1, 0.0)
-    with pytest.raises(InputError, match="coarse fit already inverts 4096 elements.*--surface-mesh-size"):
-        fitting.fine_hyperelastic(mesh, labelled, fitting.surface_nodes(mesh, labelled), target, coarse,
-                                  np.zeros(3 * mesh.n_nodes), 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
+    target = fitting.target_surface(1.1 * mesh.points[nodes], np.searchsorted(nodes, facets), max_edge_mm=1.0)
+    surf = fitting.surface_nodes(mesh, labelled)
+    coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
+    load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+    shift = np.array([0.0, 0.0, 3.0])  # a rigidly shifted hilum (--hilum translate)
+    clean = fitting.FitResult(coarse.displacement + shift, coarse.magnitudes, 1, coarse.rms_residual_mm)
+    folded_u = clean.displacement.copy()
+    free = np.setdiff1d(surf.nodes, labelled.fixed_nodes)
+    kinked = free[np.argmax(mesh.points[free, 0])]  # the lateral tip: push it through the lung's middle
+    folded_u[kinked] -= [12.0, 0.0, 0.0]
+    assert fitting.inverted_elements(mesh, folded_u) > 0
+    folded = fitting.FitResult(folded_u, coarse.magnitudes, 1, coarse.rms_residual_mm)
+
+    start, scale = fitting.admissible_start(mesh, labelled, folded.displacement)
+    assert 0.0 < scale < 1.0 and fitting.inverted_elements(mesh, start) == 0
+    np.testing.assert_allclose(start[labelled.fixed_nodes], clean.displacement[labelled.fixed_nodes])
+    assert fitting.admissible_start(mesh, labelled, clean.displacement)[1] == 1.0
+
+    fits = [fitting.fine_hyperelastic(mesh, labelled, surf, target, c, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
+            for c in (clean, folded)]
+
+    def unreached(result):  # the farthest EI point from the predicted boundary nodes, mm
+        return distance.directed_distances(target.points, mesh.points[nodes] + result.displacement[nodes]).max()
+
+    assert fits[1].info["start_scale"] == scale and fits[0].info["start_scale"] == 1.0
+    assert fitting.inverted_elements(mesh, fits[1].displacement) == 0
+    assert fits[1].rms_residual_mm < 1.05 * fits[0].rms_residual_mm
+    assert unreached(fits[1]) < 1.05 * unreached(fits[0])
+    np.testing.assert_allclose(fits[1].displacement[labelled.fixed_nodes],
+                               np.broadcast_to(shift, (len(labelled.fixed_nodes), 3)))
 
 
 def test_a_released_hilum_follows_an_ei_hilum_that_is_no_shifted_copy(fitted_case):
