@@ -609,8 +609,9 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
     coarse displacement (0 unless shifted); EI vertices that a fixed node matches within the median
     boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm. A coarse
-    fit that inverts elements (the linear model can, on fine surfaces) is first scaled back toward
-    each lung's rigid motion until none is (``admissible_start``; ``info["start_scale"]``).
+    fit that inverts elements (the linear model can, on fine surfaces) is first relaxed around the
+    folded tets toward each lung's rigid motion until none is (``admissible_start``;
+    ``info["start_scale"]``, ``info["start_radius_mm"]``).
 
     release_hilum: the fixed nodes anchor only the coarse fit. Here they join the sliding surface:
     the force the anchor exerted on them in the coarse state (their neo-Hookean internal force
@@ -624,7 +625,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     chases its worst points (the Hausdorff distance); 0 (default): all alike.
     """
     mechanics.check_material(E, nu, mesh.n_tets)
-    u, start_scale = admissible_start(mesh, regions, coarse.displacement)
+    u, start_scale, start_radius = admissible_start(mesh, regions, coarse.displacement)
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = mechanics.element_gradient_operators(mesh)
@@ -687,7 +688,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
             break  # no descent along the Newton direction: the correspondences no longer change
     info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
             "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power),
-            "start_scale": start_scale}
+            "start_scale": start_scale, "start_radius_mm": start_radius}
     if release_hilum:  # how far the released hilum left its coarse position
         moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
@@ -695,32 +696,46 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
 
 
 def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray,
-                     min_jacobian: float = 0.05) -> tuple[np.ndarray, float]:
+                     min_jacobian: float = 0.05) -> tuple[np.ndarray, float, float | None]:
     """A start for the hyperelastic step where the neo-Hookean energy is defined: the coarse
-    displacement (n, 3) mm itself if it inverts no element (scale 1), else r + a (u - r) with r
-    each lung's rigid part (the mean displacement of its fixed nodes: 0, or its hilum shift) and
-    the largest a in [0, 1) (bisection, to 1/1024) at which every tet keeps J >= ``min_jacobian``.
-    The fixed nodes keep their displacement when the hilum moved rigidly. Returns (u, a)."""
+    displacement u (n, 3) mm itself if it inverts no element, else u relaxed toward r, each lung's
+    rigid part (the mean displacement of its fixed nodes: 0, or its hilum shift), only around the
+    folded tets: r + (1 - (1 - a) w) (u - r), w = exp(-d^2 / 2R^2) with d a node's distance from
+    the nearest folded tet (mm, EE frame) and R = 2, 4, 8, 16 median edges, then everywhere (w = 1),
+    the first R whose fully relaxed fold is admissible, with the largest a (bisection, to 1/1024)
+    at which every tet keeps J >= ``min_jacobian``. The fixed nodes keep their displacement when
+    the hilum moved rigidly. Returns (start, a, R mm or None for everywhere); a = 1: u itself."""
     u = np.asarray(displacement, dtype=float).reshape(-1, 3)
-    n_inverted = inverted_elements(mesh, u)
-    if not n_inverted:
-        return u.copy(), 1.0
+    reference = tet_signed_volumes(mesh.points, mesh.tets)
+    folded = np.nonzero(tet_signed_volumes(mesh.points + u, mesh.tets) <= 0)[0]
+    if not len(folded):
+        return u.copy(), 1.0, None
     _, lung = node_components(mesh.n_nodes, mesh.tets)
     fixed = regions.fixed_nodes
     counts = np.maximum(np.bincount(lung[fixed], minlength=lung.max() + 1), 1)[:, None]
     rigid = (_sum_by_node(lung[fixed], u[fixed], lung.max() + 1) / counts)[lung]
-    reference = tet_signed_volumes(mesh.points, mesh.tets)
+    edges = mesh.tets[:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2)
+    edge = float(np.median(np.linalg.norm(mesh.points[edges[:, 0]] - mesh.points[edges[:, 1]], axis=1)))
+    to_fold, _ = cKDTree(mesh.points[mesh.tets[folded]].mean(axis=1)).query(mesh.points)
 
-    def smallest_jacobian(scale: float) -> float:
-        return float(np.min(tet_signed_volumes(mesh.points + rigid + scale * (u - rigid), mesh.tets) / reference))
+    def blend(scale: float, weight: np.ndarray) -> np.ndarray:
+        return rigid + (1.0 - (1.0 - scale) * weight)[:, None] * (u - rigid)
 
+    def admissible(start: np.ndarray) -> bool:
+        return bool(np.min(tet_signed_volumes(mesh.points + start, mesh.tets) / reference) >= min_jacobian)
+
+    for radius in (2 * edge, 4 * edge, 8 * edge, 16 * edge, None):
+        weight = np.ones(mesh.n_nodes) if radius is None else np.exp(-0.5 * (to_fold / radius) ** 2)
+        if radius is None or admissible(blend(0.0, weight)):
+            break
     low, high = 0.0, 1.0
     for _ in range(10):
         middle = 0.5 * (low + high)
-        low, high = (middle, high) if smallest_jacobian(middle) >= min_jacobian else (low, middle)
+        low, high = (middle, high) if admissible(blend(middle, weight)) else (low, middle)
     log.warning("the coarse fit inverts %d elements, where the neo-Hookean model is undefined: the hyperelastic "
-                "step starts from %.3f of it (toward each lung's rigid hilum motion)", n_inverted, low)
-    return rigid + low * (u - rigid), low
+                "step starts from it relaxed to %.3f %s (toward each lung's rigid hilum motion)", len(folded), low,
+                "everywhere" if radius is None else f"within about {radius:.0f} mm of the folded tets")
+    return blend(low, weight), low, radius
 
 
 def _released_hilum(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray, load: np.ndarray,

@@ -407,12 +407,13 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     np.testing.assert_allclose(amg.displacement, hyper.displacement, atol=1e-3)
 
 
-def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_scaled_back_until_nothing_inverts(fitted_case):
+def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_relaxed_around_the_fold(fitted_case):
     """The neo-Hookean energy is undefined at J <= 0, so a coarse fit that folds elements (the
-    linear model does on fine surfaces) is scaled back toward each lung's rigid hilum motion until
-    every tet keeps J >= 0.05, and the step then fits the surface as it does from a clean start
-    (measured: start scale 0.20, RMS residual 0.0587 vs 0.0588 mm from the clean start, farthest EI
-    point 4.218 mm both, at the fixed hilum; no inverted element; the hilum keeps its 3 mm shift)."""
+    linear model does on fine surfaces) is relaxed around the fold toward each lung's rigid hilum
+    motion until every tet keeps J >= 0.05, the rest of it kept, and the step then fits the surface
+    as it does from a clean start (measured: relaxed to 0.19 within R = 8.8 mm of the kink, nodes
+    beyond 4R untouched; RMS residual 0.0587 vs 0.0588 mm from the clean start, farthest EI point
+    4.218 mm both, at the fixed hilum; no inverted element; the hilum keeps its 3 mm shift)."""
     mesh, facets, labelled, solver, patterns = fitted_case
     nodes = np.unique(facets)
     target = fitting.target_surface(1.1 * mesh.points[nodes], np.searchsorted(nodes, facets), max_edge_mm=1.0)
@@ -428,10 +429,13 @@ def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_scaled_back_until_noth
     assert fitting.inverted_elements(mesh, folded_u) > 0
     folded = fitting.FitResult(folded_u, coarse.magnitudes, 1, coarse.rms_residual_mm)
 
-    start, scale = fitting.admissible_start(mesh, labelled, folded.displacement)
-    assert 0.0 < scale < 1.0 and fitting.inverted_elements(mesh, start) == 0
+    start, scale, radius = fitting.admissible_start(mesh, labelled, folded.displacement)
+    assert 0.0 <= scale < 1.0 and radius is not None and fitting.inverted_elements(mesh, start) == 0
     np.testing.assert_allclose(start[labelled.fixed_nodes], clean.displacement[labelled.fixed_nodes])
-    assert fitting.admissible_start(mesh, labelled, clean.displacement)[1] == 1.0
+    far = np.linalg.norm(mesh.points - mesh.points[kinked], axis=1) > 4 * radius  # only the fold is relaxed
+    assert far.sum() > 50
+    np.testing.assert_allclose(start[far], folded_u[far], atol=1e-3 * np.abs(folded_u).max())
+    assert fitting.admissible_start(mesh, labelled, clean.displacement)[1:] == (1.0, None)
 
     fits = [fitting.fine_hyperelastic(mesh, labelled, surf, target, c, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
             for c in (clean, folded)]
@@ -440,6 +444,7 @@ def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_scaled_back_until_noth
         return distance.directed_distances(target.points, mesh.points[nodes] + result.displacement[nodes]).max()
 
     assert fits[1].info["start_scale"] == scale and fits[0].info["start_scale"] == 1.0
+    assert fits[1].info["start_radius_mm"] == radius
     assert fitting.inverted_elements(mesh, fits[1].displacement) == 0
     assert fits[1].rms_residual_mm < 1.05 * fits[0].rms_residual_mm
     assert unreached(fits[1]) < 1.05 * unreached(fits[0])
