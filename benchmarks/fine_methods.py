@@ -67,6 +67,7 @@ from LungFERegLib.mesh import TetMesh  # noqa: E402
 from LungFERegLib.regions import DIAPHRAGM, MEDIASTINAL, REGION_NAMES, RIB_CAGE  # noqa: E402
 from LungFERegLib.strain import strain_measures  # noqa: E402
 from LungFERegLib.surfaces import vertex_normals  # noqa: E402
+from method_labels import parse_method  # noqa: E402
 import machine_info  # noqa: E402
 
 log = logging.getLogger("fine_methods")
@@ -228,31 +229,13 @@ def short_metrics(interior: dict) -> dict:
 # One phantom
 # --------------------------------------------------------------------------------------------
 
-HILUM_SUFFIXES = {"": "fixed", "shift": "translate", "deform": "deform"}  # "hyperelastic+deform": --hilum deform
-
-
-def _known_method(method: str) -> bool:
-    """Whether ``run_method`` understands method: FINE[+shift|+deform][+farP] (far: hyperelastic)."""
-    fine, *suffixes = method.split("+")
-    far = [s for s in suffixes if s.startswith("far")]
-    hilum = [s for s in suffixes if not s.startswith("far")]
-    try:
-        [float(s[3:]) for s in far]
-    except ValueError:
-        return False
-    return (fine in pipeline.FINE_METHODS and len(hilum) <= 1 and all(s in HILUM_SUFFIXES for s in hilum)
-            and len(far) <= 1 and (not far or fine == "hyperelastic"))
-
-
 def run_method(case: phantom.Phantom, method: str, mesh_size: float | None) -> pipeline.RegistrationResult:
     """``pipeline.register`` on one phantom; method: a fine method, optionally with "+shift" or
     "+deform" (``--hilum translate`` / ``deform``) and, for hyperelastic, "+farP"
     (``--hyperelastic-far-power P``), e.g. "hyperelastic+deform+far4"."""
-    method, *suffixes = method.split("+")
-    far = [float(s[3:]) for s in suffixes if s.startswith("far")]
-    hilum = [HILUM_SUFFIXES[s] for s in suffixes if not s.startswith("far")]
+    method, hilum, far_power = parse_method(method)
     options = pipeline.RegistrationOptions(mesh_size_mm=mesh_size, fine=method, allow_inverted=True,
-                                           hilum=(hilum or ["fixed"])[-1], hyperelastic_far_power=(far or [0.0])[-1])
+                                           hilum=hilum, hyperelastic_far_power=far_power)
     image = method in ("image", "auto")  # "auto" is "image" when both CTs are given
     return pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry, options,
                              fixed_mask=case.fixed_mask, reference_geometry=case.geometry,
@@ -770,10 +753,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if not _known_method(m)]
-    if unknown:
-        parser.error(f"unknown method(s) {unknown}; choose from {pipeline.FINE_METHODS}, optionally with "
-                     "'+shift' or '+deform' and, for hyperelastic, '+farP' (P a number)")
+    try:
+        [parse_method(m) for m in methods]
+    except ValueError as error:
+        parser.error(f"{error}; choose from {pipeline.FINE_METHODS}, optionally with '+shift' or '+deform' and, "
+                     "for hyperelastic, '+farP' (P a number)")
     if args.from_json is not None:
         data = json.loads(args.from_json.read_text())
         header = {k: data[k] for k in ("date", "machine", "command", "code", "cases", "methods", "mesh_size_mm",

@@ -43,6 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 import machine_info  # noqa: E402
+from method_labels import parse_method  # noqa: E402
 
 from LungFERegLib import cli, distance, masks, mesh_io, meshing  # noqa: E402
 from LungFERegLib.io import InputError, geometry_of, read_image, read_mask  # noqa: E402
@@ -60,7 +61,6 @@ SDM_CLAMP_MM = 40.0  # signed distances are clipped to +-40 mm: the far field ca
 CROP_MARGIN_MM = 20.0
 BSPLINE_MESH, BSPLINE_SCALES = 3, (1, 2, 4)  # control grid 3 -> 6 -> 12 per image axis
 COMMANDS: list[str] = []
-HILUM_SUFFIXES = {"": "fixed", "shift": "translate", "deform": "deform"}  # "--fine springs+shift" etc.
 
 
 def log(message: str) -> None:
@@ -131,7 +131,7 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
     deform``. mesher, surface_size_mm,
     hyperelastic_iterations: ``--mesher``, ``--surface-mesh-size``, ``--hyperelastic-iterations``
     (the last only for the hyperelastic step); far_power: ``--hyperelastic-far-power`` (hyperelastic only)."""
-    fine, hilum = fine.partition("+")[0], HILUM_SUFFIXES[fine.partition("+")[2]]
+    fine, hilum, _ = parse_method(fine, far_power=False)
     record = out / "validation_run.json"
     if reuse and record.exists() and (out / "displacement.nii.gz").exists():
         COMMANDS.append(json.loads(record.read_text())["command"] + "   # reused")
@@ -669,10 +669,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "validate_real.md")
     args = parser.parse_args(argv)
     args.fine = [f.strip() for f in args.fine.split(",") if f.strip()]
-    bad = [f for f in args.fine if f.partition("+")[0] not in FINE_METHODS or f.partition("+")[2] not in HILUM_SUFFIXES]
-    if bad:
-        parser.error(f"unknown fine method(s) {bad}: a fine method of {', '.join(FINE_METHODS)}, optionally with "
-                     "+shift or +deform")
+    try:
+        [parse_method(f, far_power=False) for f in args.fine]
+    except ValueError as error:
+        parser.error(f"{error}: a fine method of {', '.join(FINE_METHODS)}, optionally with +shift or +deform")
     names = [c.strip() for c in args.cases.split(",") if c.strip()]
     args.fine_mesh_cases = [c.strip() for c in args.fine_mesh_cases.split(",")]
     args.floor_sizes = [float(v) for v in args.floor_sizes.split(",") if v.strip()]
