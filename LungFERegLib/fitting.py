@@ -706,10 +706,10 @@ def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.n
     at which every tet keeps J >= ``min_jacobian``. The fixed nodes keep their displacement when
     the hilum moved rigidly. Returns (start, a, R mm or None for everywhere); a = 1: u itself."""
     u = np.asarray(displacement, dtype=float).reshape(-1, 3)
-    reference = tet_signed_volumes(mesh.points, mesh.tets)
     folded = np.nonzero(tet_signed_volumes(mesh.points + u, mesh.tets) <= 0)[0]
     if not len(folded):
         return u.copy(), 1.0, None
+    reference = tet_signed_volumes(mesh.points, mesh.tets)
     _, lung = node_components(mesh.n_nodes, mesh.tets)
     fixed = regions.fixed_nodes
     counts = np.maximum(np.bincount(lung[fixed], minlength=lung.max() + 1), 1)[:, None]
