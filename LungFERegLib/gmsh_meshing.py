@@ -9,7 +9,9 @@ gmsh's HXT Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside wit
 grows linearly from the surface size at the boundary to the interior size at a depth of
 ``GRADING_DEPTH`` interior sizes, and gmsh's Netgen optimiser improves the worst tets. Unlike
 the stuffing mesher there is no angle guarantee: on the real lungs the worst tet is 8-11.5
-degrees, with at most 2 of ~180 k below 10.
+degrees, with at most 2 of ~180 k below 10; ``meshing.mesh_mask`` then moves the interior nodes
+of those (``meshing.relax_slivers``): 10.5-11.5 degrees on the EE masks of N25 and COPD 1-3 at the
+default sizes, 10.3-12.3 with a 2.3 mm surface.
 
 gmsh (https://gmsh.info, PyPI package ``gmsh``) is GPL-2+; LungFEReg is BSD and does not depend on
 it: it is imported only when this backend is asked for.

@@ -544,7 +544,8 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     gmsh, of the level set whose zero set is the boundary, default the surface size).
     mesher: one of ``MESHERS``: "stuffing" (uniform lattice, this module) or "gmsh" (graded:
     boundary triangles of ``surface_size_mm``, default h / 3, growing to h inside;
-    ``gmsh_meshing``, needs the optional gmsh package).
+    ``gmsh_meshing``, needs the optional gmsh package; its tets below 10 degrees are then improved
+    by ``relax_slivers``).
     Returns a TetMesh in LPS mm.
     """
     report = progress or (lambda fraction, message: None)
@@ -558,8 +559,9 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     if mesher == "gmsh":
         from .gmsh_meshing import graded_mesh
 
-        return graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
-                           smoothing_mm=sigma, progress=progress)
+        graded = graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
+                             smoothing_mm=sigma, progress=progress)
+        return relax_slivers(graded)  # gmsh has no angle guarantee
     points, tets, offset = [], [], 0
     for part in range(1, n_parts + 1):
         start = (part - 1) / n_parts
@@ -643,3 +645,65 @@ def boundary_isosurface_error(mesh: TetMesh, phi: np.ndarray, geometry: ImageGeo
     facets, _ = boundary_facets(mesh.tets)
     nodes = np.unique(facets)
     return float(np.abs(sample_level_set(phi, geometry, mesh.points[nodes])).max())
+
+
+#: ``relax_slivers``' trial moves: the 26 directions to the neighbours of a cube's centre, unit length.
+_COMPASS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)],
+                    dtype=float)
+_COMPASS /= np.linalg.norm(_COMPASS, axis=1, keepdims=True)
+
+
+def _star_min_angle(points: np.ndarray, star: np.ndarray, node: int, trials: np.ndarray) -> np.ndarray:
+    """Smallest dihedral angle (deg) of the tets ``star`` (s, 4) around ``node`` with the node at
+    each trial position (c, 3) LPS mm; -1 where a trial inverts a tet. Returns (c,)."""
+    corners = np.broadcast_to(points[star], (len(trials),) + star.shape + (3,)).copy()
+    corners[:, star == node] = trials[:, None, :]
+    flat = corners.reshape(-1, 4, 3)
+    local = np.arange(flat.shape[0] * 4).reshape(-1, 4)
+    angles = dihedral_angles_deg(flat.reshape(-1, 3), local).min(axis=1).reshape(len(trials), -1)
+    volumes = tet_signed_volumes(flat.reshape(-1, 3), local).reshape(len(trials), -1)
+    return np.where(volumes.min(axis=1) > 0, angles.min(axis=1), -1.0)
+
+
+def relax_slivers(mesh: TetMesh, min_angle_deg: float = 10.0, rounds: int = 3) -> TetMesh:
+    """Move the interior nodes of tets with a dihedral angle below ``min_angle_deg`` so that the
+    smallest angle of the tets around each (its star) grows: a compass search (26 directions,
+    step from a quarter of the star's median edge down to 1/64 of it) that accepts a move only if
+    the star's smallest angle increases and no tet inverts. Boundary nodes never move, so the
+    boundary surface and the volume are unchanged, and no tet gets worse than the star's worst.
+    For meshers without an angle guarantee (gmsh's optimiser leaves a few tets of 8-10 degrees at
+    surface creases). A handful of flagged nodes, each a small vectorised search. Points LPS mm.
+    Returns a new TetMesh (same tets); nodes are moved only where it helps."""
+    points = mesh.points.copy()
+    tets = mesh.tets
+    facets, _ = boundary_facets(tets)
+    on_boundary = np.zeros(len(points), bool)
+    on_boundary[facets.ravel()] = True
+    order = np.argsort(tets.ravel(), kind="stable")
+    starts = np.searchsorted(tets.ravel()[order], np.arange(len(points) + 1))
+    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+    worst = dihedral_angles_deg(points, tets).min(axis=1)
+    before = float(worst.min()) if worst.size else float("nan")
+    for _ in range(rounds):
+        movable = [node for node in np.unique(tets[worst < min_angle_deg]) if not on_boundary[node]]
+        if not movable:
+            break
+        for node in movable:
+            around = order[starts[node]:starts[node + 1]] // 4
+            star = tets[around]
+            edge = np.median(np.linalg.norm(points[star[:, pairs[:, 0]]] - points[star[:, pairs[:, 1]]], axis=2))
+            best = _star_min_angle(points, star, node, points[node][None])[0]
+            step = 0.25 * edge
+            while step > edge / 64:
+                trials = points[node] + step * _COMPASS
+                scores = _star_min_angle(points, star, node, trials)
+                if scores.max() > best:
+                    best, points[node] = scores.max(), trials[scores.argmax()]
+                else:
+                    step *= 0.5
+            worst[around] = dihedral_angles_deg(points, star).min(axis=1)
+    moved = int(np.count_nonzero(np.any(points != mesh.points, axis=1)))
+    if moved:
+        log.info("relaxed %d interior nodes of tets below %g degrees: smallest angle %.2f -> %.2f", moved,
+                 min_angle_deg, before, worst.min())
+    return TetMesh(points, tets)

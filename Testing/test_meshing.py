@@ -243,3 +243,46 @@ def test_bad_input_raises_input_error():
         meshing.mesh_level_set(-np.ones(g.array_shape, np.float32), g, 0.0)
     with pytest.raises(InputError, match="shape"):
         meshing.mesh_level_set(-np.ones((9, 10, 11), np.float32), g, 2.0)
+
+
+def _squashed(mesh: TetMesh, fraction: float) -> tuple[TetMesh, int]:
+    """The mesh with one interior node moved ``fraction`` of the way to the opposite face of one
+    of its tets (a sliver), and that node."""
+    facets, _ = boundary_facets(mesh.tets)
+    interior = np.setdiff1d(np.unique(mesh.tets), facets)
+    node = int(interior[len(interior) // 2])
+    tet = mesh.tets[np.flatnonzero(np.any(mesh.tets == node, axis=1))[0]]
+    face = mesh.points[tet[tet != node]]
+    normal = np.cross(face[1] - face[0], face[2] - face[0])
+    normal /= np.linalg.norm(normal)
+    height = np.dot(mesh.points[node] - face[0], normal)
+    points = mesh.points.copy()
+    points[node] -= fraction * height * normal
+    return TetMesh(points, mesh.tets), node
+
+
+def test_relax_slivers_lifts_an_interior_sliver_above_10_degrees_without_touching_the_boundary():
+    mask, g = ellipsoid_mask((9.0, 8.0, 7.0), (1.0, 1.2, 0.9), OBLIQUE)
+    clean = meshing.mesh_mask(mask, g, size_mm=2.5)
+    squashed, node = next((m, n) for m, n in (_squashed(clean, f) for f in (0.9, 0.85, 0.8, 0.7))
+                          if meshing.mesh_quality(m).inverted_elements == 0)
+    assert meshing.mesh_quality(squashed).min_dihedral_deg < 8.0
+    relaxed = meshing.relax_slivers(squashed)
+    quality = meshing.mesh_quality(relaxed)
+    assert quality.min_dihedral_deg >= 10.0 and quality.inverted_elements == 0
+    moved = np.flatnonzero(np.any(relaxed.points != squashed.points, axis=1))
+    assert moved.tolist() == [node]  # only the sliver's interior node; the boundary stays put
+    np.testing.assert_allclose(quality.volume_mm3, meshing.mesh_quality(squashed).volume_mm3, rtol=1e-12)
+    np.testing.assert_array_equal(relaxed.tets, squashed.tets)
+    # a mesh with nothing below the bar is returned as it is
+    np.testing.assert_array_equal(meshing.relax_slivers(clean).points, clean.points)
+
+
+def test_relax_slivers_leaves_a_sliver_of_boundary_nodes_alone():
+    """Four nearly coplanar boundary nodes: nothing may move (it would change the surface)."""
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.05]], dtype=float)
+    sliver = TetMesh(points, np.array([[0, 1, 2, 3]]))
+    if tet_signed_volumes(points, sliver.tets)[0] < 0:
+        sliver = TetMesh(points, np.array([[0, 2, 1, 3]]))
+    relaxed = meshing.relax_slivers(sliver)
+    np.testing.assert_array_equal(relaxed.points, sliver.points)
