@@ -374,6 +374,28 @@ def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_
     np.testing.assert_allclose(S @ u.ravel() - r, planes.gradient(x), atol=1e-9 * np.abs(r).max())
 
 
+def test_springs_past_a_rim_pull_along_the_line_of_sight():
+    """A flat EI patch (z = 0, |x|, |y| <= 10 mm, normals +z). A node above the patch keeps its
+    plane spring; a node in the patch's plane 5 mm beyond its edge, which a plane spring leaves
+    where it is, is pulled toward the edge once the spring turns to the line of sight
+    (``plane_reach_mm``), fully beyond twice the reach, half-way at 1.5 reaches."""
+    grid = np.linspace(-10.0, 10.0, 41)
+    xs, ys = np.meshgrid(grid, grid, indexing="ij")
+    points = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+    target = fitting.TargetSurface(points, np.tile([0.0, 0.0, 1.0], (len(points), 1)), np.full(len(points), 0.25))
+    nodes = np.array([[0.0, 0.0, 2.0], [15.0, 0.0, 0.0], [11.5, 0.0, 0.0]])
+    surf = fitting.SurfaceNodes(np.arange(3), nodes, np.ones(3))
+    plain = fitting.spring_planes(nodes, surf, target, target.tree, np.ones(3))
+    bent = fitting.spring_planes(nodes, surf, target, target.tree, np.ones(3), plane_reach_mm=1.0)
+    np.testing.assert_allclose(plain.gradient(nodes).reshape(-1, 3)[1:], 0.0, atol=1e-12)  # planes: no pull
+    np.testing.assert_allclose(bent.normals[0], [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(bent.gradient(nodes).reshape(-1, 3)[0], plain.gradient(nodes).reshape(-1, 3)[0])
+    assert abs(bent.normals[1] @ [1.0, 0.0, 0.0]) == pytest.approx(1.0)  # a plane's normal: either sign
+    pull = -bent.gradient(nodes).reshape(-1, 3)[1]
+    np.testing.assert_allclose(pull, [-5.0, 0.0, 0.0], atol=1e-12)  # to the edge vertex (10, 0, 0)
+    assert abs(bent.normals[2] @ np.array([-1.0, 0.0, 1.0])) / np.sqrt(2.0) == pytest.approx(1.0)
+
+
 def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_case):
     """The EI surface is the EE ellipsoid inflated by 10 % with a narrow 12 mm bump at its base
     (a recess the EE lung does not fill). The forward springs slide past the bump; the two-way
@@ -491,11 +513,13 @@ def test_a_released_hilum_follows_an_ei_hilum_that_is_no_shifted_copy(fitted_cas
     np.testing.assert_allclose(amg.displacement, released.displacement, atol=1e-3)
 
 
-def test_far_power_pulls_the_surface_further_into_a_narrow_recess():
+def test_line_of_sight_and_far_power_pull_the_surface_further_into_a_narrow_recess():
     """A finer ellipsoid (32 k tets, 2.5 mm boundary edges) and an EI surface with a bump 12 mm
-    high and 3 mm wide (a recess tip): stiffening the backward springs of the far EI points
-    (``far_power`` 4) brings the predicted surface closer to the bump's tip than uniform springs,
-    with no element inverted (measured: farthest EI point 4.3 -> 3.3 mm)."""
+    high and 3 mm wide (a recess tip). The bump's flanks face sideways, so their tangent planes
+    pass by the nodes below them: turning those springs toward the line of sight brings the
+    predicted surface closer to the tip, and so does stiffening the backward springs of the far EI
+    points (``far_power`` 4), with no element inverted (measured: farthest EI point 4.3 mm with
+    plane springs, 3.5 with line of sight, 3.2 with far power 4 too)."""
     mesh = ellipsoid_mesh(refine=4)
     facets, _ = boundary_facets(mesh.tets)
     labelled = regions.label_boundary(mesh, facets, 1.5)
@@ -511,12 +535,14 @@ def test_far_power_pulls_the_surface_further_into_a_narrow_recess():
     surf = fitting.surface_nodes(mesh, labelled)
     coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
     load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
-    uniform, boosted = (fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3,
-                                                  stiffness_kpa_per_mm=1 / 1.5, far_power=power) for power in (0, 4))
+    planes, uniform, boosted = (fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3,
+                                                          stiffness_kpa_per_mm=1 / 1.5, far_power=power,
+                                                          line_of_sight=sight)
+                                for power, sight in ((0, False), (0, True), (4, True)))
 
     def unreached(result):  # the farthest EI point from the predicted boundary nodes, mm
         return distance.directed_distances(target.points, mesh.points[nodes] + result.displacement[nodes]).max()
 
-    assert unreached(boosted) < 0.85 * unreached(uniform)
+    assert unreached(boosted) < 0.93 * unreached(uniform) < 0.9 * 0.93 * unreached(planes)
     assert fitting.inverted_elements(mesh, boosted.displacement) == 0
     assert boosted.info["far_power"] == 4.0 and uniform.info["far_power"] == 0.0
