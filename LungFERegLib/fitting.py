@@ -719,6 +719,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
             break  # no descent along the Newton direction: the correspondences no longer change
     info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
             "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power),
+            "line_of_sight": bool(line_of_sight),
             "start_scale": start_scale, "start_radius_mm": start_radius}
     if release_hilum:  # how far the released hilum left its coarse position
         moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)

@@ -546,3 +546,4 @@ def test_line_of_sight_and_far_power_pull_the_surface_further_into_a_narrow_rece
     assert unreached(boosted) < 0.93 * unreached(uniform) < 0.9 * 0.93 * unreached(planes)
     assert fitting.inverted_elements(mesh, boosted.displacement) == 0
     assert boosted.info["far_power"] == 4.0 and uniform.info["far_power"] == 0.0
+    assert uniform.info["line_of_sight"] and not planes.info["line_of_sight"]

@@ -393,6 +393,8 @@ def validate_case(name: str, args, bindir: Path | None) -> dict:
                 in_fe = inside_mask(fe_lung, exp_ijk)
                 mapped = fe_mapping(out, X)
                 run["tre"] = tre_statistics(mapped, Y)
+                # what is left once the best global affine correction is applied: the FE map's non-affine error
+                run["tre_then_affine_oracle"] = tre_statistics(landmark_affine_fit(mapped, Y), Y)
                 run["tre_inside_fe_lung"] = tre_statistics(mapped, Y, in_fe)
                 run["landmarks_inside_fe_lung"] = int(in_fe.sum())
             case["runs"][label] = run
@@ -507,6 +509,11 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
                 t = run["tre"]
                 L.append(f"| {name} | FE {label} | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | "
                          f"{_f(t['p95_mm'])} | {_f(t['max_mm'])} | {run['timings_s']['total']:.0f} |")
+            if "tre_then_affine_oracle" in run:
+                t = run["tre_then_affine_oracle"]
+                L.append(f"| {name} | FE {label}, then an affine map fitted to the landmarks (oracle) | "
+                         f"{_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | {_f(t['p95_mm'])} | "
+                         f"{_f(t['max_mm'])} | |")
         for label, b in case.get("baselines", {}).items():
             if "tre" in b:
                 t = b["tre"]
