@@ -693,8 +693,9 @@ def relax_slivers(mesh: TetMesh, min_angle_deg: float = 10.0, rounds: int = 3) -
             star = tets[around]
             edge = np.median(np.linalg.norm(points[star[:, pairs[:, 0]]] - points[star[:, pairs[:, 1]]], axis=2))
             best = _star_min_angle(points, star, node, points[node][None])[0]
-            step = 0.25 * edge
-            while step > edge / 64:
+            step, tries = 0.25 * edge, 0
+            while step > edge / 64 and tries < 100:  # at most 100 rounds of 26 trials per node
+                tries += 1
                 trials = points[node] + step * _COMPASS
                 scores = _star_min_angle(points, star, node, trials)
                 if scores.max() > best:
