@@ -673,17 +673,19 @@ def relax_slivers(mesh: TetMesh, min_angle_deg: float = 10.0, rounds: int = 3) -
     boundary surface and the volume are unchanged, and no tet gets worse than the star's worst.
     For meshers without an angle guarantee (gmsh's optimiser leaves a few tets of 8-10 degrees at
     surface creases). A handful of flagged nodes, each a small vectorised search. Points LPS mm.
-    Returns a new TetMesh (same tets); nodes are moved only where it helps."""
-    points = mesh.points.copy()
+    Returns a new TetMesh (same tets), or ``mesh`` itself when no tet is below the bar."""
     tets = mesh.tets
+    worst = dihedral_angles_deg(mesh.points, tets).min(axis=1)
+    if not np.any(worst < min_angle_deg):  # the common case: nothing to relax, no node index to build
+        return mesh
+    points = mesh.points.copy()
     facets, _ = boundary_facets(tets)
     on_boundary = np.zeros(len(points), bool)
     on_boundary[facets.ravel()] = True
     order = np.argsort(tets.ravel(), kind="stable")
     starts = np.searchsorted(tets.ravel()[order], np.arange(len(points) + 1))
-    pairs = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
-    worst = dihedral_angles_deg(points, tets).min(axis=1)
-    before = float(worst.min()) if worst.size else float("nan")
+    pairs = np.array(LOCAL_EDGES)
+    before = float(worst.min())
     for _ in range(rounds):
         movable = [node for node in np.unique(tets[worst < min_angle_deg]) if not on_boundary[node]]
         if not movable:
