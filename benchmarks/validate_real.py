@@ -479,6 +479,13 @@ def _f(v, d=2) -> str:
     return "n/a" if v is None else f"{v:.{d}f}"
 
 
+def _tre_row(case: str, method: str, t: dict, time_s: float | None = None) -> str:
+    """One row of the report's TRE table from ``tre_statistics`` output."""
+    time = "" if time_s is None else f"{time_s:.0f} "
+    return (f"| {case} | {method} | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | "
+            f"{_f(t['p95_mm'])} | {_f(t['max_mm'])} | {time}|")
+
+
 def write_report(path: Path, cases: dict, info: dict) -> None:
     m = info["machine"]
     L = ["# Validation on real lung masks (N25, DIR-Lab COPD 1-3)", "",
@@ -497,28 +504,18 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
         if "landmarks" not in case:
             continue
         lm = case["landmarks"]
-        t = lm["identity"]
-        L.append(f"| {name} | identity (README: {lm['identity_readme_mm']}) | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | "
-                 f"{_f(t['median_mm'])} | {_f(t['p95_mm'])} | {_f(t['max_mm'])} | |")
+        L.append(_tre_row(name, f"identity (README: {lm['identity_readme_mm']})", lm["identity"]))
         if "affine_oracle" in lm:
-            t = lm["affine_oracle"]
-            L.append(f"| {name} | affine fitted to the landmarks (oracle: uses the answers) | {_f(t['mean_mm'])} | "
-                     f"{_f(t['sd_mm'])} | {_f(t['median_mm'])} | {_f(t['p95_mm'])} | {_f(t['max_mm'])} | |")
+            L.append(_tre_row(name, "affine fitted to the landmarks (oracle: uses the answers)", lm["affine_oracle"]))
         for label, run in case["runs"].items():
             if "tre" in run:
-                t = run["tre"]
-                L.append(f"| {name} | FE {label} | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | "
-                         f"{_f(t['p95_mm'])} | {_f(t['max_mm'])} | {run['timings_s']['total']:.0f} |")
+                L.append(_tre_row(name, f"FE {label}", run["tre"], run["timings_s"]["total"]))
             if "tre_then_affine_oracle" in run:
-                t = run["tre_then_affine_oracle"]
-                L.append(f"| {name} | FE {label}, then an affine map fitted to the landmarks (oracle) | "
-                         f"{_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | {_f(t['p95_mm'])} | "
-                         f"{_f(t['max_mm'])} | |")
+                L.append(_tre_row(name, f"FE {label}, then an affine map fitted to the landmarks (oracle)",
+                                  run["tre_then_affine_oracle"]))
         for label, b in case.get("baselines", {}).items():
             if "tre" in b:
-                t = b["tre"]
-                L.append(f"| {name} | {label} | {_f(t['mean_mm'])} | {_f(t['sd_mm'])} | {_f(t['median_mm'])} | "
-                         f"{_f(t['p95_mm'])} | {_f(t['max_mm'])} | {b['time_s']:.0f} |")
+                L.append(_tre_row(name, label, b["tre"], b["time_s"]))
             else:
                 L.append(f"| {name} | {label} | failed: {b['error']} | | | | | |")
     L += ["", "Landmarks inside the lung masks (nearest voxel): "
