@@ -660,6 +660,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = mechanics.element_gradient_operators(mesh)
+    pattern = mechanics.tet_block_pattern(mesh.tets, mesh.n_nodes)  # one per mesh: every tangent fills it
     tree = target.tree
     load = np.asarray(coarse_load, dtype=float).ravel()
     edges = regions.facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
@@ -695,7 +696,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
                     + planes.gradient(x) + tethers.gradient(x))
-        hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True)
+        hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True,
+                                                  pattern=pattern)
                    + planes.hessian(mesh.n_nodes) + tethers.hessian(mesh.n_nodes))
         if solver is not None and solver.backend == "pardiso":
             solver.refactor(hessian)  # same sparsity: PARDISO keeps its analysis

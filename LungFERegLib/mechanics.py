@@ -791,11 +791,102 @@ def neo_hookean_forces(mesh: TetMesh, gradients: np.ndarray, F: np.ndarray, F_in
     return np.bincount(_tet_dofs(mesh.tets).ravel(), local.ravel(), minlength=3 * mesh.n_nodes)
 
 
+@dataclass(frozen=True)
+class TetBlockPattern:
+    """Where the 12 x 12 blocks of P1 tets land in a (3n, 3n) CSR matrix with interleaved dofs.
+
+    ``indptr`` and ``indices`` (sorted in each row) are the matrix's CSR structure; ``positions``
+    (m * 144,) int32 holds, at e * 144 + 12 (3 a + i) + 3 b + k, the data index of entry
+    (3 tets[e, a] + i, 3 tets[e, b] + k). Built once per mesh by ``tet_block_pattern``; each
+    assembly is then one bincount per chunk, with none of the sorting a COO-to-CSR sum repeats
+    (a Newton loop assembles one tangent per iteration on the same mesh).
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    positions: np.ndarray
+    n_dofs: int
+
+    def assemble(self, chunks: Iterable[tuple[int, np.ndarray]]) -> sp.csr_matrix:
+        """The sum of element blocks given in chunks (index of the chunk's first tet, blocks
+        (k, 12, 12)), as a CSR matrix of this pattern (entries that sum to zero are kept)."""
+        data = np.zeros(len(self.indices))
+        for start, blocks in chunks:
+            where = self.positions[144 * start: 144 * (start + len(blocks))]
+            data += np.bincount(where, blocks.ravel(), minlength=len(data))
+        matrix = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n_dofs, self.n_dofs))
+        matrix.has_sorted_indices = True
+        return matrix
+
+
+def tet_block_pattern(tets: np.ndarray, n_nodes: int) -> TetBlockPattern:
+    """The ``TetBlockPattern`` of tets (m, 4) on n_nodes nodes: every pair of nodes that share a
+    tet couples all three components of both (the node blocks of ``_tet_dofs``)."""
+    tets = np.asarray(tets, dtype=np.int64)
+    m = len(tets)
+    first = np.repeat(tets, 4, axis=1).ravel()  # node pair (a, b) of tet e at e * 16 + 4 a + b
+    second = np.tile(tets, (1, 4)).ravel()
+    pairs, pair_of = np.unique(first * n_nodes + second, return_inverse=True)
+    degree = np.bincount(pairs // n_nodes, minlength=n_nodes)  # neighbours of each node, itself included
+    node_start = np.concatenate([[0], np.cumsum(degree)])
+    row_length = np.repeat(3 * degree, 3)  # dof row 3 a + i: all three components of a's neighbours
+    indptr = np.concatenate([[0], np.cumsum(row_length)])
+    index = np.int32 if indptr[-1] < np.iinfo(np.int32).max else np.int64  # scipy's own choice
+    rank = (pair_of.ravel() - node_start[first]).astype(index).reshape(m, 4, 1, 4, 1)  # b among a's neighbours
+    neighbour_dofs = (3 * (pairs % n_nodes)[:, None] + np.arange(3)).ravel()
+    segment = np.repeat(np.repeat(3 * node_start[:-1], 3), row_length)
+    indices = neighbour_dofs[segment + np.arange(indptr[-1]) - np.repeat(indptr[:-1], row_length)]
+    row_start = indptr.astype(index)[3 * tets[:, :, None] + np.arange(3)][:, :, :, None, None]
+    positions = row_start + 3 * rank + np.arange(3, dtype=index)  # (m, 4, 3, 4, 3)
+    return TetBlockPattern(indptr.astype(index), indices.astype(index), positions.ravel(), 3 * n_nodes)
+
+
 def _psd_part(blocks: np.ndarray) -> np.ndarray:
     """The nearest positive semi-definite matrices (k, d, d) of symmetric blocks: negative
     eigenvalues set to zero."""
     eigenvalues, vectors = np.linalg.eigh(blocks)
     return np.einsum("mij,mj,mkj->mik", vectors, np.maximum(eigenvalues, 0.0), vectors)
+
+
+def _symmetric_eigenvalues_3x3(A: np.ndarray) -> np.ndarray:
+    """Eigenvalues (m, 3), ascending, of symmetric 3 x 3 matrices A (m, 3, 3), in closed form
+    (the trigonometric solution of the characteristic cubic): about ten times faster than
+    ``np.linalg.eigvalsh`` on many small matrices, to about 1e-8 of the largest eigenvalue where
+    two of them nearly coincide (1e-15 elsewhere)."""
+    q = np.trace(A, axis1=1, axis2=2) / 3.0
+    B = A - q[:, None, None] * np.eye(3)
+    p = np.sqrt(np.einsum("mij,mij->m", B, B) / 6.0)
+    safe = np.where(p > 0, p, 1.0)
+    r = np.clip(np.linalg.det(B / safe[:, None, None]) / 2.0, -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    largest = q + 2.0 * p * np.cos(phi)
+    smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return np.stack([smallest, 3.0 * q - largest - smallest, largest], axis=1)
+
+
+#: Relative margin by which ``_convex_elements`` wants an element's smallest eigenvalue of dP/dF
+#: clear of zero before it skips the projection (covers the closed-form eigenvalues' rounding).
+CONVEXITY_MARGIN = 1e-3
+
+
+def _convex_elements(F_inv: np.ndarray, lam: np.ndarray, mu: np.ndarray, ln_J: np.ndarray) -> np.ndarray:
+    """True (m,) where the neo-Hookean stress derivative dP/dF (9 x 9) of the tet is positive
+    definite. The element tangent is V B' (dP/dF) B with B (9 x 12) onto all of F's space, so it
+    is positive semi-definite exactly then, and projecting it would change nothing. In the
+    principal frame of F (singular values sigma_i, s_i = 1 / sigma_i those of F^-1) dP/dF splits
+    into the pairs (ij, ji), i < j, with eigenvalues mu +- c s_i s_j, c = mu - lam ln J, and the
+    block mu I + c diag(s_i^2) + lam s s' (Smith, de Goes & Kim 2019, "Analytic eigensystems for
+    isotropic distortion energies"): the pairs are positive when mu > |c| s_2 s_3 (the two largest
+    s), the block when its smallest eigenvalue is. Within ``CONVEXITY_MARGIN`` of either bound the
+    tet counts as not convex."""
+    e = np.maximum(_symmetric_eigenvalues_3x3(np.einsum("mij,mkj->mik", F_inv, F_inv)), 0.0)  # s_i^2
+    c = mu - lam * ln_J
+    pairs = mu > (1.0 + CONVEXITY_MARGIN) * np.abs(c) * np.sqrt(e[:, 1] * e[:, 2])
+    s = np.sqrt(e)
+    block = lam[:, None, None] * s[:, :, None] * s[:, None, :] + np.einsum("mi,ij->mij", mu[:, None] + c[:, None] * e,
+                                                                             np.eye(3))
+    spectrum = _symmetric_eigenvalues_3x3(block)
+    return pairs & (spectrum[:, 0] > CONVEXITY_MARGIN * spectrum[:, 2])
 
 
 def _tangent_blocks(G: np.ndarray, F_inv: np.ndarray, volumes: np.ndarray, lam: np.ndarray, mu: np.ndarray,
@@ -809,46 +900,55 @@ def _tangent_blocks(G: np.ndarray, F_inv: np.ndarray, volumes: np.ndarray, lam: 
     return ke + (volumes * lam)[:, None, None, None, None] * np.einsum("mai,mbk->maibk", g, g)
 
 
+def _projected_blocks(G: np.ndarray, F_inv: np.ndarray, volumes: np.ndarray, lam: np.ndarray, mu: np.ndarray,
+                      ln_J: np.ndarray) -> np.ndarray:
+    """The positive semi-definite parts (m, 4, 3, 4, 3) of the element tangents of tets with
+    gradients G (m, 4, 3). G = Q R with orthonormal Q (4 x 3): the element matrix is Q (x) I times
+    the 9 x 9 matrix of the same form with R's rows as gradients, so its positive part is that of
+    the 9 x 9 one, mapped back (the translations stay its null space): the same result as the
+    12 x 12 eigendecomposition, in half the time."""
+    q, r = np.linalg.qr(G)
+    reduced = _psd_part(_tangent_blocks(r, F_inv, volumes, lam, mu, ln_J).reshape(-1, 9, 9))
+    return np.einsum("map,mpiqk,mbq->maibk", q, reduced.reshape(-1, 3, 3, 3, 3), q, optimize=True)
+
+
 def neo_hookean_tangent(mesh: TetMesh, gradients: np.ndarray, F_inv: np.ndarray, ln_J: np.ndarray,
                         lam: np.ndarray, mu: np.ndarray, chunk_size: int = ASSEMBLY_CHUNK,
-                        project: bool = False) -> sp.csr_matrix:
+                        project: bool = False, pattern: TetBlockPattern | None = None) -> sp.csr_matrix:
     """Consistent tangent (3n, 3n) of the neo-Hookean residual, in closed form for P1 tets.
 
     With one integration point per tet (F constant), the derivative of P : grad v in the direction
     of grad du gives, for nodes a, b and components i, k, with G_a the shape-function gradient
     (``gradients`` (m, 4, 3), 1/mm) and g_a = G_a F^-1:
     K[a i, b k] = V (mu delta_ik G_a . G_b + (mu - lam ln J) g_a,k g_b,i + lam g_a,i g_b,k).
-    F_inv (m, 3, 3), ln_J, lam, mu (m,) per tet. Chunked and group-summed like ``_assemble``;
-    4x faster than the same form evaluated by scikit-fem's form language (48 k tets: 0.50 instead
-    of 2.15 s per assembly), which the tests use as the oracle.
+    F_inv (m, 3, 3), ln_J, lam, mu (m,) per tet. Evaluated in chunks of ``chunk_size`` tets and
+    summed into the mesh's ``TetBlockPattern`` (``pattern``: pass the one of ``tet_block_pattern``
+    when assembling repeatedly on one mesh; built here otherwise). 4x faster than the same form
+    evaluated by scikit-fem's form language (48 k tets: 0.50 instead of 2.15 s per assembly), which
+    the tests use as the oracle.
     project: replace each element's 12 x 12 matrix by its positive semi-definite part (projected
     Newton, Teran et al. 2005): far from the reference the neo-Hookean energy is not convex and its
     tangent can be indefinite, where a Cholesky factor fails and a Newton step need not descend.
-    The projection is computed on the equivalent 9 x 9 matrix of the element's deformation
-    (translations removed): the same result as the 12 x 12 eigendecomposition, in half the time.
+    Only the tets whose dP/dF is not positive definite (``_convex_elements``; 3 % of them on a
+    fitted COPD lung) are projected, by ``_projected_blocks``; the others' matrices are already
+    positive semi-definite, so the result is the same as projecting every element.
     """
     volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
-    n_dofs = 3 * mesh.n_nodes
+    pattern = tet_block_pattern(mesh.tets, mesh.n_nodes) if pattern is None else pattern
 
-    def parts():
+    def chunks():
         for start in range(0, mesh.n_tets, chunk_size):
             idx = slice(start, start + chunk_size)
             material = (volumes[idx], lam[idx], mu[idx], ln_J[idx])
+            ke = _tangent_blocks(gradients[idx], F_inv[idx], *material)
             if project:
-                # G = Q R with orthonormal Q (4 x 3): the element matrix is Q (x) I times the 9 x 9
-                # matrix of the same form with R's rows as gradients, so its positive part is that
-                # of the 9 x 9 one, mapped back (the translations stay its null space)
-                q, r = np.linalg.qr(gradients[idx])
-                reduced = _psd_part(_tangent_blocks(r, F_inv[idx], *material).reshape(-1, 9, 9))
-                ke = np.einsum("map,mpiqk,mbq->maibk", q, reduced.reshape(-1, 3, 3, 3, 3), q, optimize=True)
-            else:
-                ke = _tangent_blocks(gradients[idx], F_inv[idx], *material)
-            dofs = _tet_dofs(mesh.tets[idx])
-            rows = np.broadcast_to(dofs[:, :, None], (len(dofs), 12, 12)).ravel()
-            cols = np.broadcast_to(dofs[:, None, :], (len(dofs), 12, 12)).ravel()
-            yield sp.coo_matrix((ke.reshape(-1), (rows, cols)), shape=(n_dofs, n_dofs))
+                bent = np.flatnonzero(~_convex_elements(F_inv[idx], *material[1:]))
+                if len(bent):
+                    ke[bent] = _projected_blocks(gradients[idx][bent], F_inv[idx][bent],
+                                                 *(value[bent] for value in material))
+            yield start, ke.reshape(-1, 12, 12)
 
-    return _sum_in_groups(parts(), chunk_size)
+    return pattern.assemble(chunks())
 
 
 def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarray, fixed_dofs: np.ndarray,
@@ -875,6 +975,7 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     material = {"lam": np.broadcast_to(lam, (m,)), "mu": np.broadcast_to(mu, (m,))}
     residual_form = _neo_hookean_residual_form()
     gradients = element_gradient_operators(mesh)
+    pattern = tet_block_pattern(mesh.tets, mesh.n_nodes)
     n_dofs = 3 * mesh.n_nodes
     load = np.asarray(load, dtype=float).reshape(n_dofs)
     target = np.zeros(n_dofs) if prescribed is None else np.asarray(prescribed, dtype=float).reshape(n_dofs)
@@ -897,7 +998,7 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
         for iteration in range(1, max_newton + 1):
             internal = _assemble(mesh, residual_form, fields)
             tangent = neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"],
-                                          material["lam"], material["mu"])
+                                          material["lam"], material["mu"], pattern=pattern)
             if solver is not None and solver.backend == "pardiso":
                 solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
             else:

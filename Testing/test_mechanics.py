@@ -527,6 +527,87 @@ def test_projected_neo_hookean_tangent_is_positive_semidefinite_and_exact_where_
     np.testing.assert_allclose(tangents(undeformed, True), tangents(undeformed, False), atol=1e-12 * scale)
 
 
+def test_tet_block_pattern_assembles_what_summing_triplets_gives():
+    """Random 12 x 12 blocks on a jittered oblique mesh with an unused node, given in uneven
+    chunks, sum into the pattern exactly as scipy sums the same COO triplets; the CSR structure
+    is valid (sorted, every node pair of a tet present and nothing else)."""
+    mesh = transformed(box_mesh((3, 2, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    mesh = TetMesh(np.vstack([mesh.points, [[9.0, 9.0, 9.0]]]), mesh.tets)  # a node in no tet
+    m, n = mesh.n_tets, 3 * mesh.n_nodes
+    blocks = np.random.default_rng(3).normal(size=(m, 12, 12))
+    dofs = M._tet_dofs(mesh.tets)
+    rows = np.broadcast_to(dofs[:, :, None], (m, 12, 12)).ravel()
+    cols = np.broadcast_to(dofs[:, None, :], (m, 12, 12)).ravel()
+    expected = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    pattern = M.tet_block_pattern(mesh.tets, mesh.n_nodes)
+    cuts = [0, 1, 7, m // 2, m]
+    assembled = pattern.assemble((a, blocks[a:b]) for a, b in zip(cuts[:-1], cuts[1:]))
+    assert assembled.shape == (n, n) and assembled.nnz == expected.nnz
+    assert abs(assembled - expected).max() <= 1e-13 * abs(expected).max()
+    check = assembled.copy()
+    check.has_sorted_indices = False
+    check.sort_indices()
+    assert np.array_equal(check.indices, assembled.indices)
+    assert np.all(np.diff(assembled.indptr)[-3:] == 0)  # the unused node's rows are empty
+    coupled = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+    coupled.sum_duplicates()
+    assert np.array_equal(assembled.indptr, coupled.indptr) and np.array_equal(assembled.indices, coupled.indices)
+
+
+def test_closed_form_symmetric_eigenvalues_match_lapack():
+    """The trigonometric eigenvalues of symmetric 3 x 3 matrices equal LAPACK's, ascending, for
+    random ones and for the degenerate cases (a multiple of I, a double eigenvalue, a zero matrix)."""
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(500, 3, 3))
+    A = np.concatenate([A @ np.swapaxes(A, 1, 2), A + np.swapaxes(A, 1, 2),
+                        [2.0 * np.eye(3), np.diag([1.0, 1.0, 3.0]), np.diag([4.0, -1.0, -1.0]), np.zeros((3, 3))]])
+    rotation = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    A[-3] = rotation @ A[-3] @ rotation.T
+    expected = np.linalg.eigvalsh(A)
+    scale = np.abs(expected).max(axis=1, keepdims=True) + 1e-300
+    assert np.all(np.abs(M._symmetric_eigenvalues_3x3(A) - expected) <= 1e-7 * scale)
+
+
+def test_convexity_test_agrees_with_each_elements_eigenvalues_and_skipping_changes_nothing():
+    """With each tet stretched by its own F (singular values 0.4-2.5, random rotations, random
+    moduli and nu) some tets have a convex neo-Hookean energy and some do not. ``_convex_elements`` marks a tet exactly
+    when its 12 x 12 tangent has no negative eigenvalue, and the projected tangent,
+    which projects only the other tets, equals every element projected by its own 12 x 12
+    eigendecomposition."""
+    mesh = transformed(box_mesh((3, 3, 2), (2.0, 1.5, 1.0), jitter=0.3), OBLIQUE)
+    m = mesh.n_tets
+    rng = np.random.default_rng(21)
+    lam, mu = M.lame_parameters(rng.uniform(0.5, 5.0, m), rng.uniform(0.05, 0.45, m))
+    gradients = M.element_gradient_operators(mesh)
+    # each tet its own F = R1 diag(sigma) R2 (the tangent is per element: F need not be compatible)
+    rotations = np.linalg.qr(rng.normal(size=(2, m, 3, 3)))[0]
+    rotations *= np.sign(np.linalg.det(rotations))[..., None, None]
+    sigma = np.exp(rng.uniform(np.log(0.4), np.log(2.5), size=(m, 3)))
+    F = rotations[0] @ (sigma[:, :, None] * rotations[1])
+    J = M.determinant(F)
+    assert J.min() > 0 and J.max() / J.min() > 20
+    F_inv, ln_J = np.linalg.inv(F), np.log(J)
+    convex = M._convex_elements(F_inv, lam, mu, ln_J)
+    volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
+    element = M._tangent_blocks(gradients, F_inv, volumes, lam, mu, ln_J).reshape(m, 12, 12)
+    w, v = np.linalg.eigh(element)
+    # the smallest eigenvalue besides the three translations (exact zeros), relative to the largest
+    lowest = np.sort(w, axis=1)
+    spread = np.abs(lowest).max(axis=1)
+    nonzero = np.where(np.abs(lowest) > 1e-9 * spread[:, None], lowest, np.inf)
+    smallest = nonzero.min(axis=1) / spread
+    assert 0.2 < convex.mean() < 0.95  # both kinds present
+    assert np.all(smallest[convex] > 0)
+    assert np.all(smallest[~convex] < 0)  # (none of these tets lies within the margin of the bound)
+    dofs = M._tet_dofs(mesh.tets)
+    rows = np.broadcast_to(dofs[:, :, None], (m, 12, 12)).ravel()
+    cols = np.broadcast_to(dofs[:, None, :], (m, 12, 12)).ravel()
+    positive = (v * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(v, 1, 2)
+    brute = sp.coo_matrix((positive.ravel(), (rows, cols))).tocsr()
+    projected = M.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True, chunk_size=17)
+    assert abs(projected - brute).max() <= 1e-10 * abs(brute).max()
+
+
 def test_neo_hookean_ramps_the_fixed_dofs_from_the_initial_state(monkeypatch):
     """With initial != prescribed and three steps, the fixed dofs go from the initial values to
     the prescribed ones in equal thirds (not from zero), and end on the prescribed values."""
