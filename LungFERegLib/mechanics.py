@@ -747,20 +747,6 @@ def gradient_jump_matrix(mesh: TetMesh) -> sp.csr_matrix:
 # Large deformation: compressible neo-Hookean (scikit-fem example 43)
 # --------------------------------------------------------------------------------------------
 
-def _neo_hookean_residual_form():
-    """Residual: the first Piola-Kirchhoff stress P = mu F + (lam ln J - mu) F^-T of
-    psi = mu/2 (I1 - 3) - mu ln J + lam/2 ln^2 J tested with grad v, with F, F^-1 and ln J passed
-    in precomputed per element."""
-    from skfem import LinearForm
-    from skfem.helpers import ddot, grad, transpose
-
-    @LinearForm
-    def residual(v, w):
-        return ddot(w.mu * w.F + (w.lam * w.lnJ - w.mu) * transpose(w.Finv), grad(v))
-
-    return residual
-
-
 def _tet_dofs(tets: np.ndarray) -> np.ndarray:
     """(m, 12) interleaved dofs of each tet's nodes: local dof 3 a + i is 3 * tets[:, a] + i."""
     return (3 * tets[:, :, None] + np.arange(3)).reshape(-1, 12)
@@ -783,8 +769,8 @@ def neo_hookean_forces(mesh: TetMesh, gradients: np.ndarray, F: np.ndarray, F_in
                        lam: np.ndarray, mu: np.ndarray, volumes: np.ndarray) -> np.ndarray:
     """Internal nodal forces (3n,) mN, interleaved: the derivative of ``neo_hookean_energy`` with
     respect to the nodal displacements, f[a i] = V P_ij G_a,j with the first Piola-Kirchhoff
-    stress P = mu F + (lam ln J - mu) F^-T, in closed form for P1 tets (the residual form of
-    ``solve_neo_hookean`` without scikit-fem's quadrature machinery). gradients (m, 4, 3) 1/mm;
+    stress P = mu F + (lam ln J - mu) F^-T, in closed form for P1 tets (the tests check it
+    against the same residual in scikit-fem's form language). gradients (m, 4, 3) 1/mm;
     F, F_inv (m, 3, 3); ln_J, lam, mu, reference volumes (m,)."""
     P = mu[:, None, None] * F + (lam * ln_J - mu)[:, None, None] * np.swapaxes(F_inv, 1, 2)
     local = volumes[:, None, None] * np.einsum("mij,maj->mai", P, gradients)  # (m, 4, 3)
@@ -972,9 +958,9 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     m = mesh.n_tets
     check_material(E, nu, m)
     lam, mu = lame_parameters(E, nu)
-    material = {"lam": np.broadcast_to(lam, (m,)), "mu": np.broadcast_to(mu, (m,))}
-    residual_form = _neo_hookean_residual_form()
+    lam, mu = np.broadcast_to(lam, (m,)), np.broadcast_to(mu, (m,))
     gradients = element_gradient_operators(mesh)
+    volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
     pattern = tet_block_pattern(mesh.tets, mesh.n_nodes)
     n_dofs = 3 * mesh.n_nodes
     load = np.asarray(load, dtype=float).reshape(n_dofs)
@@ -982,30 +968,29 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
     u = np.zeros(n_dofs) if initial is None else np.array(initial, dtype=float).reshape(n_dofs)
     start = u.copy()
 
-    def kinematics(u: np.ndarray) -> dict[str, np.ndarray]:
+    def kinematics(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """F, F^-1 (m, 3, 3) and ln J (m,) at the displacement u."""
         F = displacement_gradient(mesh, u, gradients) + np.eye(3)
-        J = np.linalg.det(F)
+        J = determinant(F)
         if np.any(J <= 0):
             raise RuntimeError(f"neo-Hookean solve: {int(np.sum(J <= 0))} elements inverted (J <= 0); "
                                f"increase n_steps (now {n_steps}) or reduce the load")
-        fields = {"F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(np.linalg.inv(F), 0, -1), "lnJ": np.log(J)}
-        return {**material, **fields}
+        return F, np.linalg.inv(F), np.log(J)
 
-    fields = kinematics(u)
+    F, F_inv, ln_J = kinematics(u)
     solver = None
     for step in range(1, n_steps + 1):
         c = step / n_steps
         for iteration in range(1, max_newton + 1):
-            internal = _assemble(mesh, residual_form, fields)
-            tangent = neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"],
-                                          material["lam"], material["mu"], pattern=pattern)
+            internal = neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes)
+            tangent = neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, pattern=pattern)
             if solver is not None and solver.backend == "pardiso":
                 solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
             else:
                 solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3))
             du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
-            fields = kinematics(u)
+            F, F_inv, ln_J = kinematics(u)
             norm_du, norm_u = np.linalg.norm(du), np.linalg.norm(u)
             logger.debug("neo-Hookean step %d/%d, Newton %d: |du| = %.3e", step, n_steps, iteration, norm_du)
             if norm_du <= tol * max(norm_u, 1e-300):

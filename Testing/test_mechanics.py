@@ -196,7 +196,7 @@ def test_chunked_assembly_in_several_groups_equals_one_chunk(monkeypatch):
     F = np.broadcast_to(np.eye(3) + 0.05 * rng.normal(size=(3, 3)), (m, 3, 3))
     fields = {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(np.linalg.inv(F), 0, -1),
               "lnJ": np.log(np.linalg.det(F))}
-    residual_form = M._neo_hookean_residual_form()
+    residual_form = _skfem_neo_hookean_residual_form()
     whole_vector = M._assemble(mesh, residual_form, fields, chunk_size=m)
     chunk = next(c for c in range(max(1, m // 9), m) if (-(-m // c)) % 2 == 1 and -(-m // c) >= 5)
     monkeypatch.setattr(M, "ASSEMBLY_GROUP_TETS", 2 * chunk)  # two chunks per group, and a remainder
@@ -407,6 +407,19 @@ def test_neo_hookean_from_an_initial_state_relaxes_only_the_free_dofs():
     assert np.abs(relaxed - linear).max() > 1e-4  # and not the linear one
 
 
+def _skfem_neo_hookean_residual_form():
+    """The neo-Hookean residual in scikit-fem's form language, the oracle of the closed-form
+    forces: P = mu F + (lam ln J - mu) F^-T tested with grad v, F, F^-1 and ln J given per element."""
+    from skfem import LinearForm
+    from skfem.helpers import ddot, grad, transpose
+
+    @LinearForm
+    def residual(v, w):
+        return ddot(w.mu * w.F + (w.lam * w.lnJ - w.mu) * transpose(w.Finv), grad(v))
+
+    return residual
+
+
 def _skfem_neo_hookean_tangent(mesh: TetMesh, fields: dict) -> sp.csr_matrix:
     """The neo-Hookean tangent written in scikit-fem's form language: an independent oracle."""
     from skfem import BilinearForm
@@ -452,7 +465,7 @@ def test_closed_form_neo_hookean_tangent_matches_the_form_and_the_residual_deriv
     grouped = M.neo_hookean_tangent(mesh, gradients, np.moveaxis(fields["Finv"], -1, 0), fields["lnJ"], lam, mu,
                                     chunk_size=chunk)
     assert abs(grouped - K).max() <= 1e-12 * abs(K).max()
-    residual = M._neo_hookean_residual_form()
+    residual = _skfem_neo_hookean_residual_form()
     direction, h = rng.normal(size=n), 1e-6
     difference = (M._assemble(mesh, residual, fields_at(u + h * direction))
                   - M._assemble(mesh, residual, fields_at(u - h * direction))) / (2 * h)
@@ -478,7 +491,7 @@ def test_neo_hookean_forces_are_the_energy_gradient_and_the_residual_form():
     F_inv, ln_J = np.linalg.inv(F), np.log(M.determinant(F))
     forces = M.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes)
     fields = {"lam": lam, "mu": mu, "F": np.moveaxis(F, 0, -1), "Finv": np.moveaxis(F_inv, 0, -1), "lnJ": ln_J}
-    oracle = M._assemble(mesh, M._neo_hookean_residual_form(), fields)
+    oracle = M._assemble(mesh, _skfem_neo_hookean_residual_form(), fields)
     np.testing.assert_allclose(forces, oracle, rtol=0, atol=1e-12 * np.abs(oracle).max())
     direction, h = rng.normal(size=n), 1e-6
     slope = (energy(u + h * direction) - energy(u - h * direction)) / (2 * h)
