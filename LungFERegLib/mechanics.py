@@ -456,6 +456,9 @@ class LinearSolver:
     single_precision (SuperLU with points only; PARDISO is fast enough in float64): factor in
     float32, 1.6x faster, and refine every solve in float64 until the relative residual is below
     1e-10; worth it when a factor serves few solves (the image step), not for hundreds of load cases.
+    amg_smooth_modes: False skips pyamg's smoothing of the rigid-body modes in the AMG setup
+    (``amg_hierarchy``): a third of the setup saved for up to one more CG iteration per solve,
+    worth it when the solver serves one solve (a Newton step).
     Attributes: ``method`` (resolved), ``backend`` (which factor or "amg"), ``setup_seconds``,
     ``last_iterations`` (CG iterations per column of the last AMG solve, empty for direct;
     refinement steps of a single-precision solve), ``reused_analysis`` (whether the last
@@ -465,7 +468,7 @@ class LinearSolver:
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                  points: np.ndarray | None = None, rtol: float = 1e-6, maxiter: int = 500,
                  direct_max_dofs: int | None = None, progress: Progress = None,
-                 single_precision: bool = False, direct_backend: str = "auto") -> None:
+                 single_precision: bool = False, direct_backend: str = "auto", amg_smooth_modes: bool = True) -> None:
         A = sp.csr_matrix(A)
         n_dofs = A.shape[0]
         if A.shape != (n_dofs, n_dofs) or n_dofs % 3:
@@ -499,6 +502,7 @@ class LinearSolver:
         #: nested-dissection order), "superlu-colamd" (no points given) or "amg".
         self.backend = "amg" if method == "amg" else direct
         self.single_precision = bool(single_precision) and self.backend == "superlu-nd"
+        self.amg_smooth_modes = bool(amg_smooth_modes)
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
@@ -549,8 +553,6 @@ class LinearSolver:
                 self._setup_amg(A, fixed, np.asarray(points, dtype=float))
 
     def _setup_amg(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray) -> None:
-        import pyamg
-
         if points.shape != (self.n_dofs // 3, 3):
             raise InputError(f"points must have shape ({self.n_dofs // 3}, 3), got {points.shape}")
         modes = rigid_body_modes(points)
@@ -568,11 +570,7 @@ class LinearSolver:
             system = (keep @ A @ keep + sp.diags(scale * fixed.astype(float))).tocsr().tobsr(blocksize=(3, 3))
             B = modes
             self._padded = True
-        smoother = ("block_gauss_seidel", {"sweep": "symmetric"})
-        self._amg = pyamg.smoothed_aggregation_solver(
-            system, B=B, symmetry="hermitian", strength="symmetric",
-            presmoother=smoother, postsmoother=smoother, max_coarse=300,
-            coarse_solver="splu")
+        self._amg = amg_hierarchy(system, B, smooth_modes=self.amg_smooth_modes)
         self._amg_system = system.tocsr()
         self._preconditioner = self._amg.aspreconditioner(cycle="V")
 
@@ -653,6 +651,25 @@ class LinearSolver:
             out[:, col] = x[self.free_dofs] if self._padded else x
         logger.debug("AMG-CG iterations %s", self.last_iterations)
         return out
+
+
+def amg_hierarchy(system: sp.bsr_matrix, modes: np.ndarray, smooth_modes: bool = True):
+    """pyamg smoothed-aggregation hierarchy of ``LinearSolver``'s AMG-CG for an SPD elasticity
+    system (BSR 3 x 3) with its rigid-body modes (k, 6) as near-null space: symmetric strength,
+    symmetric block Gauss-Seidel, a direct solve below 300 unknowns.
+    smooth_modes: pyamg's default of four Gauss-Seidel sweeps on the modes before aggregating.
+    False skips them: the rigid-body modes are the near-null space already, and the sweeps are a
+    third or more of the setup for 0-1 fewer CG iterations (a 280 k-tet box's stiffness: setup
+    6.9 -> 3.8 s, 18 -> 19 iterations; COPD 3's 301 k-tet Hessian: 16.2 -> 11.5 s, 24 both ways;
+    ``benchmarks/amg_benchmark.py``), which pays where a hierarchy serves one solve (a Newton step),
+    not where it serves many load cases."""
+    import pyamg
+
+    smoother = ("block_gauss_seidel", {"sweep": "symmetric"})
+    options = {} if smooth_modes else {"improve_candidates": None}
+    return pyamg.smoothed_aggregation_solver(system, B=modes, symmetry="hermitian", strength="symmetric",
+                                             presmoother=smoother, postsmoother=smoother, max_coarse=300,
+                                             coarse_solver="splu", **options)
 
 
 def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
@@ -987,7 +1004,8 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
             if solver is not None and solver.backend == "pardiso":
                 solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
             else:
-                solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3))
+                solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3),
+                                     amg_smooth_modes=False)  # one solve per tangent
             du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
             F, F_inv, ln_J = kinematics(u)

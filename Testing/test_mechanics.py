@@ -876,6 +876,21 @@ def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
         M.make_solver(K, M.node_dofs(fixed_nodes), method="direct", direct_backend="pardiso")
 
 
+def test_amg_without_smoothed_modes_solves_the_same_system(mid_problem):
+    """The Newton steps' AMG (rigid-body modes not smoothed) converges to the direct solution too,
+    in about as many CG iterations as the default hierarchy (at most two more here)."""
+    mesh, K, fixed_nodes, loads = mid_problem
+    fixed = M.node_dofs(fixed_nodes)
+    direct = M.make_solver(K, fixed, method="direct").solve(loads)
+    default = M.make_solver(K, fixed, method="amg", points=mesh.points, rtol=1e-10)
+    plain = M.make_solver(K, fixed, method="amg", points=mesh.points, rtol=1e-10, amg_smooth_modes=False)
+    assert plain.amg_smooth_modes is False and default.amg_smooth_modes is True
+    u_plain = plain.solve(loads)
+    default.solve(loads)
+    assert np.linalg.norm(u_plain - direct) < 1e-6 * np.linalg.norm(direct)
+    assert max(plain.last_iterations) <= max(default.last_iterations) + 2
+
+
 def test_amg_with_partly_fixed_nodes_matches_direct():
     mesh = box_mesh((6, 5, 8), (2.0, 2.0, 3.0), jitter=0.2)
     p = mesh.points
