@@ -25,7 +25,6 @@ Reports medians of ``--repeat`` setups and solves, and the CG iterations.
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import machine_info  # noqa: E402
+import tangent_benchmark  # noqa: E402
 from solver_benchmark import box_mesh, outward_facets  # noqa: E402
 
 from LungFERegLib import mechanics as M  # noqa: E402
@@ -56,16 +56,14 @@ def box_case(cells: int):
 
 
 def vtu_case(path: Path):
-    from LungFERegLib.mesh_io import read_vtu
-
-    mesh, point_data, _ = read_vtu(path)
+    label, mesh, displacement = tangent_benchmark.vtu_case(path)
     gradients = M.element_gradient_operators(mesh)
-    F = M.displacement_gradient(mesh, point_data["displacement"].ravel(), gradients) + np.eye(3)
+    F = M.displacement_gradient(mesh, displacement.ravel(), gradients) + np.eye(3)
     lam, mu = (np.full(mesh.n_tets, value) for value in M.lame_parameters(1.0, 0.3))
     tangent = M.neo_hookean_tangent(mesh, gradients, np.linalg.inv(F), np.log(M.determinant(F)), lam, mu, project=True)
     apex = np.flatnonzero(mesh.points[:, 2] > mesh.points[:, 2].max() - 10.0)
     load = np.random.default_rng(0).normal(size=3 * mesh.n_nodes)
-    return f"{path.parent.name}/{path.name}: projected neo-Hookean tangent", mesh, tangent, M.node_dofs(apex), load
+    return f"{label.split(' at ')[0]}: projected neo-Hookean tangent", mesh, tangent, M.node_dofs(apex), load
 
 
 def measure(matrix, modes, rhs, smooth_modes: bool) -> dict:
@@ -104,18 +102,13 @@ def run(label, mesh, matrix, fixed_dofs, load, repeat: int) -> list[dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", type=int, nargs="*", default=[36], help="box cells per axis (6 tets per cell)")
-    parser.add_argument("--vtu", type=Path, nargs="*", default=[], help="mesh_ee.vtu files of lungfereg runs")
-    parser.add_argument("--repeat", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "amg.md")
+    tangent_benchmark.add_case_arguments(parser, repeat=2, out="amg.md")
     args = parser.parse_args()
     rows = []
     for case in [box_case(cells) for cells in args.cells] + [vtu_case(path) for path in args.vtu]:
         rows += run(*case, args.repeat)
-    info = machine_info.machine()
     lines = ["# AMG-CG setup with and without improving the rigid-body candidates", "",
-             f"- command: `{' '.join(map(shlex.quote, ['.venv/bin/python', 'benchmarks/amg_benchmark.py', *sys.argv[1:]]))}`",
-             f"- machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} logical cores, Python {info['python']}",
+             *machine_info.report_lines("amg_benchmark.py"),
              f"- date: {time.strftime('%Y-%m-%d %H:%M')}; medians of {args.repeat} interleaved runs; CG to a relative "
              f"residual of {RTOL:g}", "",
              "| case | tets | free dofs | rigid-body modes | setup s | solve s | CG iterations | converged |",

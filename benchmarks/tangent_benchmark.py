@@ -25,7 +25,6 @@ largest difference between the two matrices (relative to the largest entry).
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -71,7 +70,16 @@ def box_case(cells: int) -> tuple[str, TetMesh, np.ndarray]:
     return f"box {cells}^3, 1.15x inflation, shear and compression", mesh, u
 
 
+def add_case_arguments(parser: argparse.ArgumentParser, repeat: int, out: str) -> None:
+    """The options of the benchmarks that run on boxes and on the EE meshes of lungfereg runs."""
+    parser.add_argument("--cells", type=int, nargs="*", default=[36], help="box cells per axis (6 tets per cell)")
+    parser.add_argument("--vtu", type=Path, nargs="*", default=[], help="mesh_ee.vtu files of lungfereg runs")
+    parser.add_argument("--repeat", type=int, default=repeat)
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / out)
+
+
 def vtu_case(path: Path) -> tuple[str, TetMesh, np.ndarray]:
+    """Label, EE mesh and fitted displacement (n, 3) LPS mm of a lungfereg run's mesh_ee.vtu."""
     from LungFERegLib.mesh_io import read_vtu
 
     mesh, point_data, _ = read_vtu(path)
@@ -109,21 +117,15 @@ def run(label: str, mesh: TetMesh, u: np.ndarray, repeat: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cells", type=int, nargs="*", default=[36], help="box cells per axis (6 tets per cell)")
-    parser.add_argument("--vtu", type=Path, nargs="*", default=[], help="mesh_ee.vtu files of lungfereg runs")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "tangent.md")
+    add_case_arguments(parser, repeat=3, out="tangent.md")
     args = parser.parse_args()
     cases = [box_case(cells) for cells in args.cells] + [vtu_case(path) for path in args.vtu]
     rows = []
     for label, mesh, u in cases:
         rows.append(run(label, mesh, u, args.repeat))
         print(rows[-1], flush=True)
-    info = machine_info.machine()
     lines = ["# Projected neo-Hookean tangent: every element projected and triplets summed, against convex "
-             "elements kept and a CSR pattern", "",
-             f"- command: `{' '.join(map(shlex.quote, ['.venv/bin/python', 'benchmarks/tangent_benchmark.py', *sys.argv[1:]]))}`",
-             f"- machine: {info['platform']}, {info['cpu']}, {info['cpu_count']} logical cores, Python {info['python']}",
+             "elements kept and a CSR pattern", "", *machine_info.report_lines("tangent_benchmark.py"),
              f"- date: {time.strftime('%Y-%m-%d %H:%M')}; medians of {args.repeat} runs; E = 1 kPa, nu = 0.3", "",
              "| case | tets | dofs | J min / max | tets projected | before s | now s | speed-up | pattern s (once per mesh) "
              "| max difference |", "|---|---|---|---|---|---|---|---|---|---|"]
