@@ -835,13 +835,14 @@ def tet_block_pattern(tets: np.ndarray, n_nodes: int) -> TetBlockPattern:
     row_length = np.repeat(3 * degree, 3)  # dof row 3 a + i: all three components of a's neighbours
     indptr = np.concatenate([[0], np.cumsum(row_length)])
     index = np.int32 if indptr[-1] < np.iinfo(np.int32).max else np.int64  # scipy's own choice
+    indptr = indptr.astype(index)
     rank = (pair_of.ravel() - node_start[first]).astype(index).reshape(m, 4, 1, 4, 1)  # b among a's neighbours
     neighbour_dofs = (3 * (pairs % n_nodes)[:, None] + np.arange(3)).ravel()
     segment = np.repeat(np.repeat(3 * node_start[:-1], 3), row_length)
     indices = neighbour_dofs[segment + np.arange(indptr[-1]) - np.repeat(indptr[:-1], row_length)]
-    row_start = indptr.astype(index)[3 * tets[:, :, None] + np.arange(3)][:, :, :, None, None]
+    row_start = indptr[3 * tets[:, :, None] + np.arange(3)][:, :, :, None, None]
     positions = row_start + 3 * rank + np.arange(3, dtype=index)  # (m, 4, 3, 4, 3)
-    return TetBlockPattern(indptr.astype(index), indices.astype(index), positions.ravel(), 3 * n_nodes)
+    return TetBlockPattern(indptr, indices.astype(index), positions.ravel(), 3 * n_nodes)
 
 
 def _psd_part(blocks: np.ndarray) -> np.ndarray:
@@ -883,9 +884,9 @@ def _convex_elements(F_inv: np.ndarray, lam: np.ndarray, mu: np.ndarray, ln_J: n
     s), the block when its smallest eigenvalue is. Within ``CONVEXITY_MARGIN`` of either bound the
     tet counts as not convex."""
     e = np.maximum(_symmetric_eigenvalues_3x3(np.einsum("mij,mkj->mik", F_inv, F_inv)), 0.0)  # s_i^2
-    c = mu - lam * ln_J
-    pairs = mu > (1.0 + CONVEXITY_MARGIN) * np.abs(c) * np.sqrt(e[:, 1] * e[:, 2])
     s = np.sqrt(e)
+    c = mu - lam * ln_J
+    pairs = mu > (1.0 + CONVEXITY_MARGIN) * np.abs(c) * s[:, 1] * s[:, 2]
     block = lam[:, None, None] * s[:, :, None] * s[:, None, :] + np.einsum("mi,ij->mij", mu[:, None] + c[:, None] * e,
                                                                              np.eye(3))
     spectrum = _symmetric_eigenvalues_3x3(block)

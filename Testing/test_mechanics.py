@@ -540,6 +540,17 @@ def test_projected_neo_hookean_tangent_is_positive_semidefinite_and_exact_where_
     np.testing.assert_allclose(tangents(undeformed, True), tangents(undeformed, False), atol=1e-12 * scale)
 
 
+def _summed_triplets(mesh: TetMesh, blocks: np.ndarray) -> sp.csr_matrix:
+    """Element blocks (m, 12, 12) on the interleaved dofs, summed by scipy from COO triplets."""
+    dofs = M._tet_dofs(mesh.tets)
+    shape = blocks.shape
+    rows, cols = np.broadcast_to(dofs[:, :, None], shape).ravel(), np.broadcast_to(dofs[:, None, :], shape).ravel()
+    n = 3 * mesh.n_nodes
+    summed = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    summed.sum_duplicates()
+    return summed
+
+
 def test_tet_block_pattern_assembles_what_summing_triplets_gives():
     """Random 12 x 12 blocks on a jittered oblique mesh with an unused node, given in uneven
     chunks, sum into the pattern exactly as scipy sums the same COO triplets; the CSR structure
@@ -548,10 +559,7 @@ def test_tet_block_pattern_assembles_what_summing_triplets_gives():
     mesh = TetMesh(np.vstack([mesh.points, [[9.0, 9.0, 9.0]]]), mesh.tets)  # a node in no tet
     m, n = mesh.n_tets, 3 * mesh.n_nodes
     blocks = np.random.default_rng(3).normal(size=(m, 12, 12))
-    dofs = M._tet_dofs(mesh.tets)
-    rows = np.broadcast_to(dofs[:, :, None], (m, 12, 12)).ravel()
-    cols = np.broadcast_to(dofs[:, None, :], (m, 12, 12)).ravel()
-    expected = sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=(n, n)).tocsr()
+    expected = _summed_triplets(mesh, blocks)
     pattern = M.tet_block_pattern(mesh.tets, mesh.n_nodes)
     cuts = [0, 1, 7, m // 2, m]
     assembled = pattern.assemble((a, blocks[a:b]) for a, b in zip(cuts[:-1], cuts[1:]))
@@ -562,8 +570,7 @@ def test_tet_block_pattern_assembles_what_summing_triplets_gives():
     check.sort_indices()
     assert np.array_equal(check.indices, assembled.indices)
     assert np.all(np.diff(assembled.indptr)[-3:] == 0)  # the unused node's rows are empty
-    coupled = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
-    coupled.sum_duplicates()
+    coupled = _summed_triplets(mesh, np.ones((m, 12, 12)))
     assert np.array_equal(assembled.indptr, coupled.indptr) and np.array_equal(assembled.indices, coupled.indices)
 
 
@@ -612,11 +619,7 @@ def test_convexity_test_agrees_with_each_elements_eigenvalues_and_skipping_chang
     assert 0.2 < convex.mean() < 0.95  # both kinds present
     assert np.all(smallest[convex] > 0)
     assert np.all(smallest[~convex] < 0)  # (none of these tets lies within the margin of the bound)
-    dofs = M._tet_dofs(mesh.tets)
-    rows = np.broadcast_to(dofs[:, :, None], (m, 12, 12)).ravel()
-    cols = np.broadcast_to(dofs[:, None, :], (m, 12, 12)).ravel()
-    positive = (v * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(v, 1, 2)
-    brute = sp.coo_matrix((positive.ravel(), (rows, cols))).tocsr()
+    brute = _summed_triplets(mesh, (v * np.maximum(w, 0.0)[:, None, :]) @ np.swapaxes(v, 1, 2))
     projected = M.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True, chunk_size=17)
     assert abs(projected - brute).max() <= 1e-10 * abs(brute).max()
 
