@@ -56,14 +56,14 @@ def box_case(cells: int):
 
 
 def vtu_case(path: Path):
-    label, mesh, displacement = tangent_benchmark.vtu_case(path)
+    mesh, displacement = tangent_benchmark.fitted_mesh(path)
     gradients = M.element_gradient_operators(mesh)
     F = M.displacement_gradient(mesh, displacement.ravel(), gradients) + np.eye(3)
     lam, mu = (np.full(mesh.n_tets, value) for value in M.lame_parameters(1.0, 0.3))
     tangent = M.neo_hookean_tangent(mesh, gradients, np.linalg.inv(F), np.log(M.determinant(F)), lam, mu, project=True)
     apex = np.flatnonzero(mesh.points[:, 2] > mesh.points[:, 2].max() - 10.0)
     load = np.random.default_rng(0).normal(size=3 * mesh.n_nodes)
-    return f"{label.split(' at ')[0]}: projected neo-Hookean tangent", mesh, tangent, M.node_dofs(apex), load
+    return f"{path.parent.name}/{path.name}: projected neo-Hookean tangent", mesh, tangent, M.node_dofs(apex), load
 
 
 def measure(matrix, modes, rhs, smooth_modes: bool) -> dict:

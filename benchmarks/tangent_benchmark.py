@@ -78,14 +78,18 @@ def add_case_arguments(parser: argparse.ArgumentParser, repeat: int, out: str) -
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / out)
 
 
-def vtu_case(path: Path) -> tuple[str, TetMesh, np.ndarray]:
-    """Label, EE mesh and fitted displacement (n, 3) LPS mm of a lungfereg run's mesh_ee.vtu."""
+def fitted_mesh(path: Path) -> tuple[TetMesh, np.ndarray]:
+    """EE mesh and fitted displacement (n, 3) LPS mm of a lungfereg run's mesh_ee.vtu."""
     from LungFERegLib.mesh_io import read_vtu
 
     mesh, point_data, _ = read_vtu(path)
     if "displacement" not in point_data:
         raise SystemExit(f"{path} has no 'displacement' point array: give the mesh_ee.vtu of a lungfereg run")
-    return f"{path.parent.name}/{path.name} at its fitted displacement", mesh, point_data["displacement"]
+    return mesh, point_data["displacement"]
+
+
+def vtu_case(path: Path) -> tuple[str, TetMesh, np.ndarray]:
+    return (f"{path.parent.name}/{path.name} at its fitted displacement", *fitted_mesh(path))
 
 
 def median_time(call, repeat: int):
