@@ -703,7 +703,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
             solver.refactor(hessian)  # same sparsity: PARDISO keeps its analysis
         else:
             solver = mechanics.make_solver(hessian, fixed_dofs, method=method, points=mesh.points,
-                                           amg_smooth_modes=False)  # one solve per Newton step
+                                           amg_kind="plain")  # one solve per Newton step
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
         current, step = total_energy(u, F, planes), 1.0
         while total_energy(u + step * du, deformation(u + step * du), planes) > current:  # inf: an inverted element

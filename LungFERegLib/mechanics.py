@@ -52,6 +52,10 @@ DIRECT_MAX_DOFS = 10_000
 #: a single solve near this limit would be faster with AMG; the fits' many load cases are not.
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
+#: The AMG-CG preconditioners of ``LinearSolver`` (``amg_preconditioner``): "smoothed" where one
+#: hierarchy serves many load cases, "plain" where it serves one solve (a Newton step).
+AMG_KINDS = ("smoothed", "plain")
+
 #: Elements per scikit-fem assembly chunk; bounds the peak memory of the COO triplets (144 per
 #: tet). Small chunks also reuse their buffers: the phantom's 62 k-tet stiffness takes 0.7 s in
 #: chunks of 32 k on its first call in a process, 1.1-1.3 s in one chunk (fresh pages for 200 MB).
@@ -456,9 +460,9 @@ class LinearSolver:
     single_precision (SuperLU with points only; PARDISO is fast enough in float64): factor in
     float32, 1.6x faster, and refine every solve in float64 until the relative residual is below
     1e-10; worth it when a factor serves few solves (the image step), not for hundreds of load cases.
-    amg_smooth_modes: False skips pyamg's smoothing of the rigid-body modes in the AMG setup
-    (``amg_hierarchy``): a third of the setup saved for up to one more CG iteration per solve,
-    worth it when the solver serves one solve (a Newton step).
+    amg_kind: the AMG preconditioner (``amg_preconditioner``): "smoothed" (smoothed aggregation,
+    for a solver that serves many load cases) or "plain" (plain aggregation in a W-cycle, a sixth
+    of the setup: for a solver that serves one solve, a Newton step).
     Attributes: ``method`` (resolved), ``backend`` (which factor or "amg"), ``setup_seconds``,
     ``last_iterations`` (CG iterations per column of the last AMG solve, empty for direct;
     refinement steps of a single-precision solve), ``reused_analysis`` (whether the last
@@ -468,7 +472,7 @@ class LinearSolver:
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                  points: np.ndarray | None = None, rtol: float = 1e-6, maxiter: int = 500,
                  direct_max_dofs: int | None = None, progress: Progress = None,
-                 single_precision: bool = False, direct_backend: str = "auto", amg_smooth_modes: bool = True) -> None:
+                 single_precision: bool = False, direct_backend: str = "auto", amg_kind: str = "smoothed") -> None:
         A = sp.csr_matrix(A)
         n_dofs = A.shape[0]
         if A.shape != (n_dofs, n_dofs) or n_dofs % 3:
@@ -502,7 +506,9 @@ class LinearSolver:
         #: nested-dissection order), "superlu-colamd" (no points given) or "amg".
         self.backend = "amg" if method == "amg" else direct
         self.single_precision = bool(single_precision) and self.backend == "superlu-nd"
-        self.amg_smooth_modes = bool(amg_smooth_modes)
+        if amg_kind not in AMG_KINDS:
+            raise InputError(f"unknown AMG kind {amg_kind!r}; use one of {', '.join(AMG_KINDS)}")
+        self.amg_kind = amg_kind
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
@@ -570,9 +576,8 @@ class LinearSolver:
             system = (keep @ A @ keep + sp.diags(scale * fixed.astype(float))).tocsr().tobsr(blocksize=(3, 3))
             B = modes
             self._padded = True
-        self._amg = amg_hierarchy(system, B, smooth_modes=self.amg_smooth_modes)
+        self._amg, self._preconditioner = amg_preconditioner(system, B, kind=self.amg_kind)
         self._amg_system = system.tocsr()
-        self._preconditioner = self._amg.aspreconditioner(cycle="V")
 
     @property
     def n_free(self) -> int:
@@ -653,23 +658,38 @@ class LinearSolver:
         return out
 
 
-def amg_hierarchy(system: sp.bsr_matrix, modes: np.ndarray, smooth_modes: bool = True):
-    """pyamg smoothed-aggregation hierarchy of ``LinearSolver``'s AMG-CG for an SPD elasticity
-    system (BSR 3 x 3) with its rigid-body modes (k, 6) as near-null space: symmetric strength,
-    symmetric block Gauss-Seidel, a direct solve below 300 unknowns.
-    smooth_modes: pyamg's default of four Gauss-Seidel sweeps on the modes before aggregating.
-    False skips them: the rigid-body modes are the near-null space already, and the sweeps are a
-    third or more of the setup for 0-1 fewer CG iterations (a 280 k-tet box's stiffness: setup
-    6.9 -> 3.8 s, 18 -> 19 iterations; COPD 3's 301 k-tet Hessian: 16.2 -> 11.5 s, 24 both ways;
-    ``benchmarks/amg_benchmark.py``), which pays where a hierarchy serves one solve (a Newton step),
-    not where it serves many load cases."""
+def amg_preconditioner(system: sp.bsr_matrix, modes: np.ndarray, kind: str = "smoothed"):
+    """pyamg aggregation hierarchy and CG preconditioner (a ``LinearOperator``) for an SPD
+    elasticity system (BSR 3 x 3) with its rigid-body modes (k, 6) as near-null space: symmetric
+    strength, block Gauss-Seidel, a direct solve below 300 unknowns. Returns (hierarchy, M).
+
+    kind "smoothed": smoothed aggregation with pyamg's defaults (the modes improved by four
+    Gauss-Seidel sweeps, Jacobi-smoothed prolongation), symmetric sweeps before and after the coarse
+    correction, a V-cycle. The fewest CG iterations, for the fits whose hierarchy serves many
+    load cases.
+    kind "plain": plain aggregation of the modes as they are (tentative prolongation, not
+    smoothed), one forward sweep before and one backward sweep after the coarse correction (still
+    a symmetric preconditioner), a W-cycle. The setup is a sixth of the other's and each CG
+    iteration cheaper (sparser coarse levels, half the sweeps), for a few more iterations: for a
+    hierarchy that serves one solve (a Newton step). COPD 3's projected neo-Hookean Hessians
+    with springs (``fine_hyperelastic``, 249 k dofs), setup + solve to 1e-6: 13.8 -> 5.3 s (11 ->
+    15 CG iterations) at the first Newton step, 8.9 -> 3.8 s (6 -> 9) at the sixth; more in
+    ``benchmarks/results/amg.md``."""
     import pyamg
 
-    smoother = ("block_gauss_seidel", {"sweep": "symmetric"})
-    options = {} if smooth_modes else {"improve_candidates": None}
-    return pyamg.smoothed_aggregation_solver(system, B=modes, symmetry="hermitian", strength="symmetric",
-                                             presmoother=smoother, postsmoother=smoother, max_coarse=300,
-                                             coarse_solver="splu", **options)
+    if kind not in AMG_KINDS:
+        raise InputError(f"unknown AMG kind {kind!r}; use one of {', '.join(AMG_KINDS)}")
+    if kind == "smoothed":
+        smoother = ("block_gauss_seidel", {"sweep": "symmetric"})
+        hierarchy = pyamg.smoothed_aggregation_solver(system, B=modes, symmetry="hermitian", strength="symmetric",
+                                                      presmoother=smoother, postsmoother=smoother, max_coarse=300,
+                                                      coarse_solver="splu")
+        return hierarchy, hierarchy.aspreconditioner(cycle="V")
+    hierarchy = pyamg.smoothed_aggregation_solver(
+        system, B=modes, symmetry="hermitian", strength="symmetric", smooth=None, improve_candidates=None,
+        presmoother=("block_gauss_seidel", {"sweep": "forward"}),
+        postsmoother=("block_gauss_seidel", {"sweep": "backward"}), max_coarse=300, coarse_solver="splu")
+    return hierarchy, hierarchy.aspreconditioner(cycle="W")
 
 
 def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
@@ -680,7 +700,7 @@ def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
     ``DIRECT_MAX_DOFS`` with SuperLU, AMG-CG above), "direct" or "amg".
     points (n, 3) LPS mm are needed for AMG (rigid-body modes) and for "auto" to choose AMG.
     Extra keyword arguments (rtol, maxiter, direct_max_dofs, progress, single_precision,
-    direct_backend) go to ``LinearSolver``.
+    direct_backend, amg_kind) go to ``LinearSolver``.
     """
     return LinearSolver(A, fixed_dofs, method=method, points=points, **kwargs)
 
@@ -1006,7 +1026,7 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
                 solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
             else:
                 solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3),
-                                     amg_smooth_modes=False)  # one solve per tangent
+                                     amg_kind="plain")  # one solve per tangent
             du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
             F, F_inv, ln_J = kinematics(u)

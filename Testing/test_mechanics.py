@@ -879,19 +879,26 @@ def test_superlu_can_be_forced_by_environment(mid_problem, monkeypatch):
         M.make_solver(K, M.node_dofs(fixed_nodes), method="direct", direct_backend="pardiso")
 
 
-def test_amg_without_smoothed_modes_solves_the_same_system(mid_problem):
-    """The Newton steps' AMG (rigid-body modes not smoothed) converges to the direct solution too,
-    in about as many CG iterations as the default hierarchy (at most two more here)."""
+def test_plain_amg_solves_the_same_system(mid_problem):
+    """The Newton steps' AMG (plain aggregation, forward/backward sweeps, W-cycle) converges to
+    the direct solution too, in at most twice the smoothed hierarchy's CG iterations, and its
+    prolongators are the tentative ones: each fine node's 3 rows touch one aggregate's 6 columns."""
     mesh, K, fixed_nodes, loads = mid_problem
     fixed = M.node_dofs(fixed_nodes)
     direct = M.make_solver(K, fixed, method="direct").solve(loads)
     default = M.make_solver(K, fixed, method="amg", points=mesh.points, rtol=1e-10)
-    plain = M.make_solver(K, fixed, method="amg", points=mesh.points, rtol=1e-10, amg_smooth_modes=False)
-    assert plain.amg_smooth_modes is False and default.amg_smooth_modes is True
+    plain = M.make_solver(K, fixed, method="amg", points=mesh.points, rtol=1e-10, amg_kind="plain")
+    assert (plain.amg_kind, default.amg_kind) == ("plain", "smoothed")
+    assert len(plain._amg.levels) > 1
+    for level in plain._amg.levels[:-1]:
+        assert level.P.blocksize == (3, 6) and np.diff(level.P.indptr).max() == 1
+    assert max(np.diff(level.P.indptr).max() for level in default._amg.levels[:-1]) > 1
     u_plain = plain.solve(loads)
     default.solve(loads)
     assert np.linalg.norm(u_plain - direct) < 1e-6 * np.linalg.norm(direct)
-    assert max(plain.last_iterations) <= max(default.last_iterations) + 2
+    assert max(plain.last_iterations) <= 2 * max(default.last_iterations)
+    with pytest.raises(InputError, match="AMG kind"):
+        M.make_solver(K, fixed, method="amg", points=mesh.points, amg_kind="smoothed-modes")
 
 
 def test_amg_with_partly_fixed_nodes_matches_direct():
@@ -902,8 +909,9 @@ def test_amg_with_partly_fixed_nodes_matches_direct():
     rng = np.random.default_rng(2)
     load = M.normal_traction_operator(p, top) @ rng.uniform(0.0, 0.2, mesh.n_nodes)
     u_direct = M.make_solver(K, roller_dofs(p), method="direct").solve(load)
-    amg = M.make_solver(K, roller_dofs(p), method="amg", points=p, rtol=1e-10)
-    assert np.linalg.norm(amg.solve(load) - u_direct) < 1e-6 * np.linalg.norm(u_direct)
+    for kind in ("smoothed", "plain"):
+        amg = M.make_solver(K, roller_dofs(p), method="amg", points=p, rtol=1e-10, amg_kind=kind)
+        assert np.linalg.norm(amg.solve(load) - u_direct) < 1e-6 * np.linalg.norm(u_direct)
 
 
 @pytest.mark.parametrize("method", ["direct", "amg"])
@@ -999,6 +1007,23 @@ def test_neo_hookean_uniaxial_dead_load_matches_analytic_stretch():
     stress = M.neo_hookean_stress(M.displacement_gradient(mesh, u), E, nu)
     assert np.allclose(stress["stress_zz"], traction / l2**2, atol=1e-8)
     assert np.abs(stress["stress_xx"]).max() < 1e-8 and np.abs(stress["stress_xz"]).max() < 1e-8
+
+
+def test_neo_hookean_with_plain_amg_reaches_the_direct_state(monkeypatch):
+    """solve_neo_hookean with AMG-CG: every Newton step gets a plain-aggregation hierarchy of its
+    own tangent, and the Newton iteration ends where the direct solves end."""
+    mesh = box_mesh((8, 7, 9), (2.0, 2.0, 3.0), jitter=0.2, seed=3)
+    p = mesh.points
+    top = facets_where(mesh, outward_facets(mesh), np.isclose(p[:, 2], 3.0))
+    load = M.normal_traction_operator(p, top) @ np.full(mesh.n_nodes, 0.3)
+    direct = M.solve_neo_hookean(mesh, 2.0, 0.35, roller_dofs(p), load, n_steps=2, method="direct")
+    kinds = []
+    real_preconditioner = M.amg_preconditioner
+    monkeypatch.setattr(M, "amg_preconditioner", lambda *a, **k: kinds.append(k["kind"]) or real_preconditioner(*a, **k))
+    amg = M.solve_neo_hookean(mesh, 2.0, 0.35, roller_dofs(p), load, n_steps=2, method="amg")
+    assert len(kinds) >= 4 and set(kinds) == {"plain"}  # two load steps, at least two Newton steps each
+    assert np.abs(amg - direct).max() < 1e-6 * np.abs(direct).max()
+    assert np.abs(direct).max() > 0.4  # a large deformation: 17 % stretch of the 3 mm box
 
 
 def test_neo_hookean_small_load_agrees_with_linear():

@@ -1,23 +1,23 @@
-"""AMG-CG setup with and without pyamg's smoothing of the rigid-body modes (``mechanics.amg_hierarchy``).
+"""AMG-CG with the two preconditioners of ``mechanics.amg_preconditioner``, on the same matrices.
 
 Usage (from the repository root):
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/amg_benchmark.py [--cells 36 55] [--vtu RUN/mesh_ee.vtu]
         [--repeat 2] [--out benchmarks/results/amg.md]
 
-pyamg's smoothed aggregation smooths the near-null-space candidates by four symmetric block
-Gauss-Seidel sweeps before it aggregates (its default ``improve_candidates``). Our candidates are
-the six rigid-body modes, the near-null space of elasticity already. Since 2026-12-21 the Newton
-steps of ``--fine hyperelastic`` and ``--material neo-hookean``, whose every AMG hierarchy serves
-one solve, skip the sweeps (``LinearSolver(amg_smooth_modes=False)``); the fits that solve many
-load cases with one hierarchy keep them. This measures both on the same matrices, interleaved,
-with the library's other settings and CG to the library's relative residual 1e-6:
+"smoothed" (smoothed aggregation, pyamg's defaults, symmetric block Gauss-Seidel, V-cycle) serves
+the fits that solve many load cases with one hierarchy. "plain" (plain aggregation of the rigid-body
+modes as they are, one forward sweep before and one backward sweep after the coarse correction,
+W-cycle) serves the Newton steps of ``--fine hyperelastic`` and ``--material neo-hookean``, whose
+every hierarchy serves one solve. This measures both, interleaved, with CG to the library's
+relative residual 1e-6:
 
 - the solver benchmark's jittered 1 mm box (6 tets per cell), E = 5 kPa, nu = 0.4, base fixed,
   0.1 kPa outward traction elsewhere (``solver_benchmark``'s problem);
 - with ``--vtu``: the projected neo-Hookean tangent (what ``--fine hyperelastic`` solves with at
-  every Newton step) of a ``lungfereg run``'s EE mesh at its fitted displacement, E = 1 kPa,
-  nu = 0.3, with the nodes within 10 mm of the apex (highest z) fixed and a random right-hand side.
+  every Newton step, without its springs) of a ``lungfereg run``'s EE mesh at its fitted
+  displacement, E = 1 kPa, nu = 0.3, with the nodes within 10 mm of the apex (highest z) fixed and
+  a random right-hand side.
 
 Reports medians of ``--repeat`` setups and solves, and the CG iterations.
 """
@@ -43,7 +43,7 @@ from solver_benchmark import box_mesh, outward_facets  # noqa: E402
 from LungFERegLib import mechanics as M  # noqa: E402
 
 RTOL = 1e-6
-VARIANTS = {"smoothed (pyamg's default: load-case fits)": True, "not smoothed (Newton steps)": False}
+VARIANTS = {"smoothed (load-case fits)": "smoothed", "plain (Newton steps)": "plain"}
 
 
 def box_case(cells: int):
@@ -66,9 +66,9 @@ def vtu_case(path: Path):
     return f"{path.parent.name}/{path.name}: projected neo-Hookean tangent", mesh, tangent, M.node_dofs(apex), load
 
 
-def measure(matrix, modes, rhs, smooth_modes: bool) -> dict:
+def measure(matrix, modes, rhs, kind: str) -> dict:
     start = time.perf_counter()
-    hierarchy = M.amg_hierarchy(matrix.tobsr(blocksize=(3, 3)), modes, smooth_modes=smooth_modes)
+    _, preconditioner = M.amg_preconditioner(matrix.tobsr(blocksize=(3, 3)), modes, kind=kind)
     setup = time.perf_counter() - start
     iterations = [0]
 
@@ -76,7 +76,7 @@ def measure(matrix, modes, rhs, smooth_modes: bool) -> dict:
         iterations[0] += 1
 
     start = time.perf_counter()
-    _, info = spla.cg(matrix, rhs, rtol=RTOL, atol=0.0, maxiter=500, M=hierarchy.aspreconditioner(cycle="V"),
+    _, info = spla.cg(matrix, rhs, rtol=RTOL, atol=0.0, maxiter=500, M=preconditioner,
                       callback=count)
     return {"setup_s": setup, "solve_s": time.perf_counter() - start, "iterations": iterations[0], "converged": info == 0}
 
@@ -86,13 +86,13 @@ def run(label, mesh, matrix, fixed_dofs, load, repeat: int) -> list[dict]:
     system = matrix.tocsr()[free][:, free].tocsr()
     modes = M.rigid_body_modes(mesh.points)[free]
     results = {name: [] for name in VARIANTS}
-    measure(system, modes, load[free], False)  # warm-up (imports, first allocations), not counted
+    measure(system, modes, load[free], "plain")  # warm-up (imports, first allocations), not counted
     for _ in range(repeat):  # interleaved, so that a drifting machine affects both alike
-        for name, smooth_modes in VARIANTS.items():
-            results[name].append(measure(system, modes, load[free], smooth_modes))
+        for name, kind in VARIANTS.items():
+            results[name].append(measure(system, modes, load[free], kind))
     rows = []
     for name, runs in results.items():
-        rows.append({"case": label, "tets": mesh.n_tets, "free_dofs": len(free), "candidates": name,
+        rows.append({"case": label, "tets": mesh.n_tets, "free_dofs": len(free), "preconditioner": name,
                      "setup_s": float(np.median([r["setup_s"] for r in runs])),
                      "solve_s": float(np.median([r["solve_s"] for r in runs])),
                      "iterations": sorted({r["iterations"] for r in runs}), "converged": all(r["converged"] for r in runs)})
@@ -107,13 +107,13 @@ def main() -> None:
     rows = []
     for case in [box_case(cells) for cells in args.cells] + [vtu_case(path) for path in args.vtu]:
         rows += run(*case, args.repeat)
-    lines = ["# AMG-CG setup with and without improving the rigid-body candidates", "",
+    lines = ["# AMG-CG with the smoothed and the plain aggregation preconditioner", "",
              *machine_info.report_lines("amg_benchmark.py"),
              f"- date: {time.strftime('%Y-%m-%d %H:%M')}; medians of {args.repeat} interleaved runs; CG to a relative "
              f"residual of {RTOL:g}", "",
-             "| case | tets | free dofs | rigid-body modes | setup s | solve s | CG iterations | converged |",
+             "| case | tets | free dofs | preconditioner | setup s | solve s | CG iterations | converged |",
              "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['case']} | {r['tets']:,} | {r['free_dofs']:,} | {r['candidates']} | {r['setup_s']:.2f} | "
+    lines += [f"| {r['case']} | {r['tets']:,} | {r['free_dofs']:,} | {r['preconditioner']} | {r['setup_s']:.2f} | "
               f"{r['solve_s']:.2f} | {', '.join(map(str, r['iterations']))} | {'yes' if r['converged'] else 'NO'} |"
               for r in rows]
     args.out.write_text("\n".join(lines) + "\n")
