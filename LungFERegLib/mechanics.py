@@ -679,16 +679,14 @@ def amg_preconditioner(system: sp.bsr_matrix, modes: np.ndarray, kind: str = "sm
 
     if kind not in AMG_KINDS:
         raise InputError(f"unknown AMG kind {kind!r}; use one of {', '.join(AMG_KINDS)}")
+    common = {"B": modes, "symmetry": "hermitian", "strength": "symmetric", "max_coarse": 300, "coarse_solver": "splu"}
     if kind == "smoothed":
-        smoother = ("block_gauss_seidel", {"sweep": "symmetric"})
-        hierarchy = pyamg.smoothed_aggregation_solver(system, B=modes, symmetry="hermitian", strength="symmetric",
-                                                      presmoother=smoother, postsmoother=smoother, max_coarse=300,
-                                                      coarse_solver="splu")
+        sweeps = ("block_gauss_seidel", {"sweep": "symmetric"})
+        hierarchy = pyamg.smoothed_aggregation_solver(system, presmoother=sweeps, postsmoother=sweeps, **common)
         return hierarchy, hierarchy.aspreconditioner(cycle="V")
-    hierarchy = pyamg.smoothed_aggregation_solver(
-        system, B=modes, symmetry="hermitian", strength="symmetric", smooth=None, improve_candidates=None,
-        presmoother=("block_gauss_seidel", {"sweep": "forward"}),
-        postsmoother=("block_gauss_seidel", {"sweep": "backward"}), max_coarse=300, coarse_solver="splu")
+    hierarchy = pyamg.smoothed_aggregation_solver(system, smooth=None, improve_candidates=None,
+                                                  presmoother=("block_gauss_seidel", {"sweep": "forward"}),
+                                                  postsmoother=("block_gauss_seidel", {"sweep": "backward"}), **common)
     return hierarchy, hierarchy.aspreconditioner(cycle="W")
 
 
