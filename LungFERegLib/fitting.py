@@ -699,11 +699,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True,
                                                   pattern=pattern)
                    + planes.hessian(mesh.n_nodes) + tethers.hessian(mesh.n_nodes))
-        if solver is not None and solver.backend == "pardiso":
-            solver.refactor(hessian)  # same sparsity: PARDISO keeps its analysis
-        else:
-            solver = mechanics.make_solver(hessian, fixed_dofs, method=method, points=mesh.points,
-                                           amg_kind="plain")  # one solve per Newton step
+        solver = mechanics.newton_step_solver(solver, hessian, fixed_dofs, method=method, points=mesh.points)
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
         current, step = total_energy(u, F, planes), 1.0
         while total_energy(u + step * du, deformation(u + step * du), planes) > current:  # inf: an inverted element

@@ -506,9 +506,7 @@ class LinearSolver:
         #: nested-dissection order), "superlu-colamd" (no points given) or "amg".
         self.backend = "amg" if method == "amg" else direct
         self.single_precision = bool(single_precision) and self.backend == "superlu-nd"
-        if amg_kind not in AMG_KINDS:
-            raise InputError(f"unknown AMG kind {amg_kind!r}; use one of {', '.join(AMG_KINDS)}")
-        self.amg_kind = amg_kind
+        self.amg_kind = _checked_amg_kind(amg_kind)
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
         self.last_iterations: list[int] = []
@@ -658,6 +656,12 @@ class LinearSolver:
         return out
 
 
+def _checked_amg_kind(kind: str) -> str:
+    if kind not in AMG_KINDS:
+        raise InputError(f"unknown AMG kind {kind!r}; use one of {', '.join(AMG_KINDS)}")
+    return kind
+
+
 def amg_preconditioner(system: sp.bsr_matrix, modes: np.ndarray, kind: str = "smoothed"):
     """pyamg aggregation hierarchy and CG preconditioner (a ``LinearOperator``) for an SPD
     elasticity system (BSR 3 x 3) with its rigid-body modes (k, 6) as near-null space: symmetric
@@ -677,8 +681,7 @@ def amg_preconditioner(system: sp.bsr_matrix, modes: np.ndarray, kind: str = "sm
     ``benchmarks/results/amg.md``."""
     import pyamg
 
-    if kind not in AMG_KINDS:
-        raise InputError(f"unknown AMG kind {kind!r}; use one of {', '.join(AMG_KINDS)}")
+    _checked_amg_kind(kind)
     common = {"B": modes, "symmetry": "hermitian", "strength": "symmetric", "max_coarse": 300, "coarse_solver": "splu"}
     if kind == "smoothed":
         sweeps = ("block_gauss_seidel", {"sweep": "symmetric"})
@@ -701,6 +704,19 @@ def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
     direct_backend, amg_kind) go to ``LinearSolver``.
     """
     return LinearSolver(A, fixed_dofs, method=method, points=points, **kwargs)
+
+
+def newton_step_solver(solver: LinearSolver | None, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
+                       points: np.ndarray | None = None) -> LinearSolver:
+    """The solver for a Newton step's matrix A (3n, 3n), given the last step's solver (None at the
+    first step; same mesh, so the same sparsity, and the same fixed dofs). PARDISO refactors A in
+    the symbolic analysis it kept; the other backends are set up anew, AMG with plain aggregation
+    (``amg_preconditioner``: its hierarchy serves one solve). points (n, 3) LPS mm: AMG's
+    rigid-body modes."""
+    if solver is not None and solver.backend == "pardiso":
+        solver.refactor(A)
+        return solver
+    return make_solver(A, fixed_dofs, method=method, points=points, amg_kind="plain")
 
 
 def node_dofs(nodes: np.ndarray, components: tuple[int, ...] = (0, 1, 2)) -> np.ndarray:
@@ -1020,11 +1036,8 @@ def solve_neo_hookean(mesh: TetMesh, E: float | np.ndarray, nu: float | np.ndarr
         for iteration in range(1, max_newton + 1):
             internal = neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes)
             tangent = neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, pattern=pattern)
-            if solver is not None and solver.backend == "pardiso":
-                solver.refactor(tangent)  # the same mesh, so the same pattern: PARDISO keeps its analysis
-            else:
-                solver = make_solver(tangent, fixed_dofs, method=method, points=mesh.points + u.reshape(-1, 3),
-                                     amg_kind="plain")  # one solve per tangent
+            solver = newton_step_solver(solver, tangent, fixed_dofs, method=method,
+                                        points=mesh.points + u.reshape(-1, 3))
             du = solver.solve(c * load - internal, prescribed=start + c * (target - start) - u)
             u = u + du
             F, F_inv, ln_J = kinematics(u)
