@@ -224,8 +224,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="pressure-field step: spacing of its traction basis in mm (default: 2.5 mesh sizes or "
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")
     p.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
-                   help="hyperelastic step: Newton iterations, the first four with forward springs only "
-                        "(default 10; more fit closer, each costs about one factorisation)")
+                   help="hyperelastic step: most Newton iterations, the first four with forward springs only "
+                        "(default 40); it stops earlier once its energy settles and keeps its least-energy "
+                        "state. Each costs about one factorisation")
     p.add_argument("--hyperelastic-far-power", type=float, default=0.0, metavar="P",
                    help="hyperelastic step: EI surface points farther than one boundary edge (mm) from the "
                         "predicted surface pull (distance / edge)^P times harder, so the fit chases its worst "

@@ -45,11 +45,15 @@ from .surfaces import vertex_normals
 log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 
-#: ``fine_hyperelastic``'s Newton iterations by default, and how many of them use forward springs
-#: only. On COPD 3 (graded, 2.3 mm surface) 16 iterations instead of 10 lower the TRE from 4.26 to
-#: 4.19 mm, for about 50 s more (README, *Graded meshes*).
-HYPERELASTIC_ITERATIONS = 10
+#: ``fine_hyperelastic``'s most Newton iterations by default (it stops earlier once its energy
+#: settles: after 9 on the phantom, 24-28 on the real lungs; README, *When the hyperelastic fit
+#: stops*), and how many of them use forward springs only.
+HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
+#: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
+#: iterations in a row without it end the fit
+HYPERELASTIC_TOLERANCE = 1e-3
+HYPERELASTIC_PATIENCE = 4
 #: with a released hilum, the stiffness of the tethers holding the hilum nodes near their coarse
 #: positions, relative to the surface springs' (0.1 and 0.01 fitted COPD 1 alike: the springs lead)
 HILUM_TETHER = 0.1
@@ -616,7 +620,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                       forward_iterations: int = HYPERELASTIC_FORWARD,
                       method: str = "auto", progress: Progress | None = None,
                       release_hilum: bool = False, far_power: float = 0.0,
-                      line_of_sight: bool = True) -> FitResult:
+                      line_of_sight: bool = True, tolerance: float = HYPERELASTIC_TOLERANCE,
+                      patience: int = HYPERELASTIC_PATIENCE) -> FitResult:
     """Sliding springs on the compressible neo-Hookean model: minimise
 
         Pi(u) = W(u) - f'u + sum_c k_c / 2 (n_c . (X_c + u_c) - d_c)^2
@@ -649,6 +654,17 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     surface are stiffened by (distance / edge)^far_power (``spring_planes``), so that the fit
     chases its worst points (the Hausdorff distance); 0 (default): all alike.
 
+    Stopping: re-found correspondences need not converge; they can cycle between a few states
+    (on the real lungs, a handful of nodes pulled into a thin EI recess jump between its sides), so
+    the state after a fixed count is a sample of that cycle and moves with round-off. Each two-way
+    iteration's energy Pi, with the correspondences re-found at its start state, is compared: the
+    fit stops once ``patience`` two-way iterations in a row have not lowered it by ``tolerance``
+    times its size below where it last fell that far (``info["stopped"]`` "energy settled"; a
+    cumulative test: small gains that add up to it count), else after ``iterations``
+    Newton steps ("iterations") or when the line search finds no descent ("no descent"), and
+    returns the two-way state of least energy it visited (``info["returned_iteration"]``: how many
+    Newton steps led to it; ``info["energy_uJ"]``: Pi of every state compared, uJ).
+
     line_of_sight: a spring whose node lies more than one median boundary edge from its vertex
     along the vertex's tangent plane (past a rim: an EI fin or recess tip the predicted surface does
     not cover) turns toward the line from node to vertex (``spring_planes(plane_reach_mm)``); False:
@@ -656,6 +672,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     power 4, hilum deform) it lowers the Hausdorff distance from 8.1 to 6.3 mm (2.51 -> 1.95 %).
     """
     mechanics.check_material(E, nu, mesh.n_tets)
+    if not (tolerance >= 0 and patience >= 1):
+        raise ValueError(f"the stopping rule needs tolerance >= 0 and patience >= 1, got {tolerance} and {patience}")
     u, start_scale, start_radius = admissible_start(mesh, regions, coarse.displacement)
     lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in mechanics.lame_parameters(E, nu))
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
@@ -667,6 +685,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     spacing = float(np.median(np.linalg.norm(mesh.points[edges[:, 0]] - mesh.points[edges[:, 1]], axis=1)))
     history = [coarse.rms_residual_mm]
     steps: list[float] = []
+    energies: list[float] = []
     solver = None
 
     def deformation(v: np.ndarray) -> np.ndarray:
@@ -686,13 +705,37 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         return (mechanics.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel() + planes.energy(x)
                 + tethers.energy(x))
 
+    def springs_at(v: np.ndarray, two_way: bool) -> SpringPlanes:
+        x = mesh.points + v
+        return spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas,
+                             stiffness_kpa_per_mm * target.areas if two_way else None,
+                             fixed_positions=x[anchored], fixed_reach_mm=spacing, far_power=far_power,
+                             far_scale_mm=spacing, plane_reach_mm=spacing if line_of_sight else None)
+
+    best: tuple[float, int, np.ndarray] | None = None  # the two-way state of least energy: (Pi, iteration, u)
+    reference, stalled, stopped = np.inf, 0, "iterations"  # the energy of the last gain of ``tolerance``
+
+    def compare(energy: float, iteration: int, v: np.ndarray) -> None:
+        """Keep the least-energy state; count the iterations since the energy last fell by tolerance."""
+        nonlocal best, reference, stalled
+        if best is None or energy < best[0]:
+            best = (energy, iteration, v)
+        if energy < reference - tolerance * abs(reference) or not np.isfinite(reference):
+            reference, stalled = energy, 0
+        else:
+            stalled += 1
+
     for iteration in range(iterations):
+        two_way = iteration >= forward_iterations
+        planes, F = springs_at(u, two_way), deformation(u)
+        current, step = total_energy(u, F, planes), 1.0
+        energies.append(current)
+        if two_way:
+            compare(current, iteration, u)
+            if stalled >= patience:
+                stopped = "energy settled"
+                break
         x = mesh.points + u
-        backward = stiffness_kpa_per_mm * target.areas if iteration >= forward_iterations else None
-        planes = spring_planes(x[surf.nodes], surf, target, tree, stiffness_kpa_per_mm * surf.areas, backward,
-                               fixed_positions=x[anchored], fixed_reach_mm=spacing, far_power=far_power,
-                               far_scale_mm=spacing, plane_reach_mm=spacing if line_of_sight else None)
-        F = deformation(u)
         F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
                     + planes.gradient(x) + tethers.gradient(x))
@@ -701,7 +744,6 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                    + planes.hessian(mesh.n_nodes) + tethers.hessian(mesh.n_nodes))
         solver = mechanics.newton_step_solver(solver, hessian, fixed_dofs, method=method, points=mesh.points)
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
-        current, step = total_energy(u, F, planes), 1.0
         while total_energy(u + step * du, deformation(u + step * du), planes) > current:  # inf: an inverted element
             step *= 0.5
             if step < 1e-3:
@@ -713,17 +755,25 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         if progress is not None:
             progress((iteration + 1) / iterations, f"hyperelastic iteration {iteration + 1}: rms {history[-1]:.3f} mm")
         log.info("hyperelastic iteration %d (%s springs): step %.3g, rms %.3f mm", iteration + 1,
-                 "forward" if backward is None else "two-way", step, history[-1])
-        if step == 0.0 and backward is not None:
+                 "two-way" if two_way else "forward", step, history[-1])
+        if step == 0.0 and two_way:
+            stopped = "no descent"
             break  # no descent along the Newton direction: the correspondences no longer change
+    else:
+        if iterations > forward_iterations:  # the last state's energy, with its own correspondences
+            energies.append(total_energy(u, deformation(u), springs_at(u, True)))
+            compare(energies[-1], iterations, u)
+    final = len(steps)
+    if best is not None:
+        final, u = best[1], best[2]
     info = {"spring_kPa_per_mm": stiffness_kpa_per_mm, "forward_iterations": forward_iterations,
-            "line_search_steps": steps, "hilum_released": bool(release_hilum), "far_power": float(far_power),
-            "line_of_sight": bool(line_of_sight),
-            "start_scale": start_scale, "start_radius_mm": start_radius}
+            "line_search_steps": steps, "energy_uJ": energies, "stopped": stopped, "returned_iteration": final,
+            "hilum_released": bool(release_hilum), "far_power": float(far_power),
+            "line_of_sight": bool(line_of_sight), "start_scale": start_scale, "start_radius_mm": start_radius}
     if release_hilum:  # how far the released hilum left its coarse position
         moved = np.linalg.norm(u[regions.fixed_nodes] - coarse.displacement[regions.fixed_nodes], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
-    return FitResult(u, {}, len(steps), history[-1], history, info)
+    return FitResult(u, {}, len(steps), history[final], history, info)
 
 
 def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray,

@@ -396,12 +396,10 @@ def test_springs_past_a_rim_pull_along_the_line_of_sight():
     assert abs(bent.normals[2] @ np.array([-1.0, 0.0, 1.0])) / np.sqrt(2.0) == pytest.approx(1.0)
 
 
-def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_case):
-    """The EI surface is the EE ellipsoid inflated by 10 % with a narrow 12 mm bump at its base
-    (a recess the EE lung does not fill). The forward springs slide past the bump; the two-way
-    hyperelastic springs reach into it, fit the whole surface closer and invert no element
-    (measured: bump-side node-set distance 10.1 coarse, 7.7 springs, 4.2 mm hyperelastic; RMS
-    residual 0.35 and 0.14 mm, smallest J 1.00 and 0.95)."""
+def bump_case(fitted_case):
+    """The EE ellipsoid's boundary inflated by 10 % with a narrow 12 mm bump at its base (a recess
+    the EE lung does not fill) as the EI surface, and the coarse fit to it: (boundary nodes,
+    target, surface nodes, coarse fit, coarse load)."""
     mesh, facets, labelled, solver, patterns = fitted_case
     nodes = np.unique(facets)
     triangles = np.searchsorted(nodes, facets)
@@ -411,7 +409,16 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     target = fitting.target_surface(1.1 * points + bump[:, None] * normals, triangles, max_edge_mm=1.0)
     surf = fitting.surface_nodes(mesh, labelled)
     coarse = fitting.fit_loads(solver, mesh, patterns, surf, target)
-    load = sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+    return nodes, target, surf, coarse, sum(coarse.magnitudes[p.name] * p.load for p in patterns)
+
+
+def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_case):
+    """The EI surface has a bump the EE lung does not fill (``bump_case``). The forward springs
+    slide past the bump; the two-way hyperelastic springs reach into it, fit the whole surface
+    closer and invert no element (measured: bump-side node-set distance 10.1 coarse, 7.7 springs,
+    4.2 mm hyperelastic; RMS residual 0.35 and 0.14 mm, smallest J 1.00 and 0.95)."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    nodes, target, surf, coarse, load = bump_case(fitted_case)
     stiffness = mechanics.assemble_stiffness(mesh, 1.0, 0.3)
     springs = fitting.fine_springs(stiffness, mesh, labelled, surf, target, coarse, load, stiffness_kpa_per_mm=1 / 3)
     hyper = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3)
@@ -427,6 +434,36 @@ def test_hyperelastic_fit_reaches_into_a_bump_that_forward_springs_miss(fitted_c
     amg = fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3, stiffness_kpa_per_mm=1 / 3,
                                     method="amg")  # the large meshes' solver: the same fit
     np.testing.assert_allclose(amg.displacement, hyper.displacement, atol=1e-3)
+
+
+def test_hyperelastic_fit_stops_when_its_energy_settles_and_keeps_its_least_energy_state(fitted_case):
+    """Re-found correspondences can cycle instead of converging. On the bump case the two-way
+    energy settles within ten iterations and then alternates between two states for ever
+    (measured: -1352.619 and -1352.559 uJ from the twelfth on), so the state after a fixed count
+    depends on its parity. The fit stops once ``patience`` iterations gain less than ``tolerance``
+    and returns the least-energy state it visited: the same state for any count beyond the stop,
+    and within ``tolerance`` of the least energy of a fit that never stops early (measured: after
+    10 Newton steps instead of 12, 2.0e-5 of the energy and 0.013 mm apart)."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    nodes, target, surf, coarse, load = bump_case(fitted_case)
+
+    def fit(**options):
+        return fitting.fine_hyperelastic(mesh, labelled, surf, target, coarse, load, 1.0, 0.3,
+                                         stiffness_kpa_per_mm=1 / 3, **options)
+
+    settled, longer, never = fit(iterations=30), fit(iterations=60), fit(iterations=30, patience=30)
+    assert settled.info["stopped"] == "energy settled" and len(settled.info["line_search_steps"]) < 30
+    np.testing.assert_allclose(settled.displacement, longer.displacement, atol=1e-9)  # round-off apart
+    assert settled.info["returned_iteration"] == longer.info["returned_iteration"]
+    assert never.info["stopped"] == "iterations" and len(never.info["line_search_steps"]) == 30
+    energies = np.array(never.info["energy_uJ"])  # Pi of the states after 0, 1, ..., 30 Newton steps
+    assert len(energies) == 31 and np.ptp(energies[-6:]) > 1e-6 * abs(energies[-1])  # it cycles
+    forward = never.info["forward_iterations"]
+    assert never.info["returned_iteration"] == forward + int(np.argmin(energies[forward:]))
+    least, kept = energies[never.info["returned_iteration"]], settled.info["energy_uJ"][settled.info["returned_iteration"]]
+    assert least <= kept <= least + fitting.HYPERELASTIC_TOLERANCE * abs(least)
+    np.testing.assert_allclose(settled.displacement, never.displacement, atol=0.05)  # mm; measured 0.013
+    assert settled.rms_residual_mm == settled.history[settled.info["returned_iteration"]]
 
 
 def test_hyperelastic_fit_starts_from_a_folded_coarse_fit_relaxed_around_the_fold(fitted_case):

@@ -663,7 +663,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--surface-mesh-size", type=float, default=None, metavar="MM",
                         help="with --mesher gmsh: the runs' --surface-mesh-size (default: a third of the mesh size)")
     parser.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
-                        help="the hyperelastic runs' --hyperelastic-iterations (default 10)")
+                        help="the hyperelastic runs' --hyperelastic-iterations (default: the library's, 40 at most)")
     parser.add_argument("--hyperelastic-far-power", type=float, default=0.0, metavar="P",
                         help="--hyperelastic-far-power of the hyperelastic runs (default 0)")
     parser.add_argument("--no-niftyreg", action="store_true", help="skip the NiftyReg baseline")
