@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 
 #: ``fine_hyperelastic``'s most Newton iterations by default (it stops earlier once its energy
-#: settles: after 9 on the phantom, 24-28 on the real lungs; README, *When the hyperelastic fit
+#: settles: after 9 on the phantoms, 18-27 on the real lungs; README, *When the hyperelastic fit
 #: stops*), and how many of them use forward springs only.
 HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
@@ -663,7 +663,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     cumulative test: small gains that add up to it count), else after ``iterations``
     Newton steps ("iterations") or when the line search finds no descent ("no descent"), and
     returns the two-way state of least energy it visited (``info["returned_iteration"]``: how many
-    Newton steps led to it; ``info["energy_uJ"]``: Pi of every state compared, uJ).
+    Newton steps led to it; ``info["energy_uJ"]``: Pi of each state with its own correspondences,
+    uJ, forward springs only in the first ``forward_iterations``).
 
     line_of_sight: a spring whose node lies more than one median boundary edge from its vertex
     along the vertex's tangent plane (past a rim: an EI fin or recess tip the predicted surface does

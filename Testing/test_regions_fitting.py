@@ -442,8 +442,8 @@ def test_hyperelastic_fit_stops_when_its_energy_settles_and_keeps_its_least_ener
     (measured: -1352.619 and -1352.559 uJ from the twelfth on), so the state after a fixed count
     depends on its parity. The fit stops once ``patience`` iterations gain less than ``tolerance``
     and returns the least-energy state it visited: the same state for any count beyond the stop,
-    and within ``tolerance`` of the least energy of a fit that never stops early (measured: after
-    10 Newton steps instead of 12, 2.0e-5 of the energy and 0.013 mm apart)."""
+    and within ``tolerance`` of the least energy of a fit that never stops early (measured: both
+    keep the state after 12 Newton steps; two runs of one fit differ by 3e-15 mm, round-off)."""
     mesh, facets, labelled, solver, patterns = fitted_case
     nodes, target, surf, coarse, load = bump_case(fitted_case)
 
@@ -460,9 +460,10 @@ def test_hyperelastic_fit_stops_when_its_energy_settles_and_keeps_its_least_ener
     assert len(energies) == 31 and np.ptp(energies[-6:]) > 1e-6 * abs(energies[-1])  # it cycles
     forward = never.info["forward_iterations"]
     assert never.info["returned_iteration"] == forward + int(np.argmin(energies[forward:]))
-    least, kept = energies[never.info["returned_iteration"]], settled.info["energy_uJ"][settled.info["returned_iteration"]]
-    assert least <= kept <= least + fitting.HYPERELASTIC_TOLERANCE * abs(least)
-    np.testing.assert_allclose(settled.displacement, never.displacement, atol=0.05)  # mm; measured 0.013
+    least = energies[never.info["returned_iteration"]]
+    kept = settled.info["energy_uJ"][settled.info["returned_iteration"]]
+    assert least - 1e-12 * abs(least) <= kept <= least + fitting.HYPERELASTIC_TOLERANCE * abs(least)  # round-off
+    np.testing.assert_allclose(settled.displacement, never.displacement, atol=0.05)  # mm
     assert settled.rms_residual_mm == settled.history[settled.info["returned_iteration"]]
 
 
