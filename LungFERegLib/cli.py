@@ -135,6 +135,10 @@ def print_summary(summary: dict) -> None:
           f"{err['characteristic_length_mm']:.1f} mm), HD95 {err['hd95_mm']:.2f} mm, mean {err['mean_mm']:.2f} mm")
     s = summary["strain"]
     print("strain mean±sd: " + ", ".join(f"{c} {s[c]['mean']:+.3f}±{s[c]['std']:.3f}" for c in ("xx", "yy", "zz", "J")))
+    fine = summary.get("loads", {}).get("fine_info", {})
+    if "stopped" in fine:  # the hyperelastic step: how long it ran and which state it kept
+        print(f"hyperelastic fit: {len(fine['line_search_steps'])} Newton steps ({fine['stopped']}), the state after "
+              f"{fine['returned_iteration']} kept")
     regional = summary["options"].get("regional_E_kPa") or {}
     if regional:
         print("regional E: " + ", ".join(f"label {label} {r['E_kPa']:g} kPa ({r['tets']} tets, "

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from LungFERegLib import accuracy, mechanics, meshing, phantom, pipeline, regions, resample
+from LungFERegLib import accuracy, cli, fitting, mechanics, meshing, phantom, pipeline, regions, resample
 from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry, lps_to_ras_points, lps_to_ras_tensor_components
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, facet_normals, node_components
@@ -497,7 +497,7 @@ def test_neo_hookean_material_keeps_the_fitted_surface_and_relaxes_the_interior(
         RegistrationOptions(material="mooney").validated()
 
 
-def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs):
+def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs, capsys):
     """--fine hyperelastic: the displacement is the neo-Hookean fit's own equilibrium (no interior
     re-solve), the stress is that model's Cauchy stress of it, and the summary says so."""
     result = runs("lps", fine="hyperelastic")
@@ -506,8 +506,14 @@ def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs):
     gradient = mechanics.displacement_gradient(result.ee_mesh, result.displacement)
     expected = mechanics.neo_hookean_stress(gradient, 1.0, 0.3)
     np.testing.assert_allclose(result.element_strain["von_mises"], expected["von_mises"], rtol=1e-12)
-    steps = result.summary["loads"]["fine_info"]["line_search_steps"]
-    assert len(steps) == 10 and all(0 < s <= 1 for s in steps)  # the default ten Newton steps, none rejected
+    info = result.summary["loads"]["fine_info"]
+    steps = info["line_search_steps"]
+    assert all(0 < s <= 1 for s in steps)  # no Newton step rejected
+    assert info["stopped"] == "energy settled" and len(steps) < fitting.HYPERELASTIC_ITERATIONS  # measured: 10
+    assert len(info["energy_uJ"]) == len(steps) + 1 and info["returned_iteration"] <= len(steps)
+    cli.print_summary(result.summary)
+    assert (f"hyperelastic fit: {len(steps)} Newton steps (energy settled), the state after "
+            f"{info['returned_iteration']} kept" in capsys.readouterr().out)
 
 
 def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
