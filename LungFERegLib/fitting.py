@@ -754,7 +754,8 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         steps.append(step)
         history.append(surface_plane_rms(u, surf, target, tree))
         if progress is not None:
-            progress((iteration + 1) / iterations, f"hyperelastic iteration {iteration + 1}: rms {history[-1]:.3f} mm")
+            progress((iteration + 1) / iterations, f"hyperelastic iteration {iteration + 1} (at most {iterations}; "
+                     f"it stops once the energy settles): rms {history[-1]:.3f} mm")
         log.info("hyperelastic iteration %d (%s springs): step %.3g, rms %.3f mm", iteration + 1,
                  "two-way" if two_way else "forward", step, history[-1])
         if step == 0.0 and two_way:
