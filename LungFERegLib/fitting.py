@@ -721,7 +721,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
         nonlocal best, reference, stalled
         if best is None or energy < best[0]:
             best = (energy, iteration, v)
-        if energy < reference - tolerance * abs(reference) or not np.isfinite(reference):
+        if not np.isfinite(reference) or energy < reference - tolerance * abs(reference):
             reference, stalled = energy, 0
         else:
             stalled += 1
