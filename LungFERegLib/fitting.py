@@ -46,8 +46,8 @@ log = logging.getLogger(__name__)
 Progress = Callable[[float, str], None]
 
 #: ``fine_hyperelastic``'s most Newton iterations by default (it stops earlier once its energy
-#: settles: after 9 on the phantoms, 18-27 on the real lungs; README, *When the hyperelastic fit
-#: stops*), and how many of them use forward springs only.
+#: settles: after 9 on the phantoms, 18-27 on the real lungs; benchmarks/README.md, *When the
+#: hyperelastic fit stops*), and how many of them use forward springs only.
 HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
