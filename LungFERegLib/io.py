@@ -81,15 +81,26 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
         image = sitk.ReadImage(str(path))
     except RuntimeError as exc:
         raise InputError(f"{path}: cannot be read as an image ({exc.args[0].splitlines()[0]})") from exc
+    if image.GetDimension() != 3:
+        raise InputError(f"{path}: expected a 3-D image, got {image.GetDimension()}-D")
     return sitk.GetArrayFromImage(image), geometry_of(image)
 
 
 def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.ndarray, ImageGeometry]:
-    """Read a label image as a boolean mask (k, j, i): voxels equal to ``label``, or all non-zero
-    voxels when ``label`` is None."""
+    """Read a label image as a boolean mask (k, j, i) with its LPS geometry: voxels equal to
+    ``label``, or all non-zero voxels when ``label`` is None. InputError for a vector image, for
+    non-integer values (a probability map or a CT in floats) and, without ``label``, for negative
+    values (a CT in HU, whose every non-zero voxel would count as lung)."""
     array, geometry = read_image(path)
     if array.ndim != 3:
         raise InputError(f"{path}: a mask must be a scalar image, this one has {array.shape[-1]} components")
+    if label is None and array.dtype.kind in "if" and array.min() < 0:
+        raise InputError(f"{path}: holds negative values (down to {float(array.min()):g}), as a CT in HU does, so it "
+                         "is not a mask; pass the lung mask, with the CT as --ct, or pick the lung's value with "
+                         "the --*-label option")
+    if not holds_integers(array):
+        raise InputError(f"{path}: holds non-integer values ({float(array.min()):g} to {float(array.max()):g}), so it "
+                         "is not a mask; threshold a probability map first (e.g. at 0.5), or pass the CT as --ct")
     mask = array != 0 if label is None else array == label
     if not mask.any():
         what = "no non-zero voxels" if label is None else f"no voxels with label {label}"

@@ -20,6 +20,12 @@ log = logging.getLogger(__name__)
 #: 26-connectivity (faces, edges and corners touch) for foreground components.
 CONNECTIVITY_26 = np.ones((3, 3, 3), dtype=bool)
 
+#: Below this fraction of the EE lung inside the EI lung the masks are refused as not in one
+#: patient frame, and below ``WARN_OVERLAP`` the run warns. Breathing keeps most of the EE lung
+#: inside the larger EI lung: 97-98 % on N25, DIR-Lab COPD 1-3 and the phantom.
+MIN_OVERLAP = 0.25
+WARN_OVERLAP = 0.75
+
 
 def checked_mask(mask: np.ndarray, geometry: ImageGeometry, what: str = "mask") -> np.ndarray:
     """The mask as a boolean (k, j, i) array; InputError when its shape does not match the
@@ -34,6 +40,45 @@ def checked_mask(mask: np.ndarray, geometry: ImageGeometry, what: str = "mask") 
     if not mask.any():
         raise InputError(f"{what} is empty (no voxels set); check the segmentation or the label value")
     return mask
+
+
+def sampled_voxel_centres_lps(mask: np.ndarray, geometry: ImageGeometry, max_points: int = 200_000) -> np.ndarray:
+    """LPS centres (n, 3) mm of the mask's voxels, every m-th voxel in array order so that at
+    most about ``max_points`` are returned (all of them for smaller masks)."""
+    flat = np.flatnonzero(mask)
+    flat = flat[::max(1, -(-flat.size // max_points))]
+    kji = np.stack(np.unravel_index(flat, mask.shape), axis=1)
+    return geometry.index_to_lps(kji[:, ::-1])
+
+
+def overlap_fraction(ee_mask: np.ndarray, ee_geometry: ImageGeometry, ei_mask: np.ndarray,
+                     ei_geometry: ImageGeometry) -> float:
+    """Fraction of the EE lung's voxel centres (world LPS, sampled) whose nearest EI voxel is in
+    the EI mask. Masks are boolean (k, j, i) on their own grids, which need not match."""
+    points = sampled_voxel_centres_lps(ee_mask, ee_geometry)
+    return float(np.mean(ei_geometry.nearest_voxel_values(ei_mask, points, outside=0) > 0))
+
+
+def check_lungs_overlap(ee_mask: np.ndarray, ee_geometry: ImageGeometry, ei_mask: np.ndarray,
+                        ei_geometry: ImageGeometry) -> float:
+    """The EE lung's overlap with the EI lung (``overlap_fraction``); InputError below
+    ``MIN_OVERLAP``, a warning below ``WARN_OVERLAP``. Masks whose lungs hardly overlap are not
+    in one patient frame (a wrong origin or direction in one file), and no breathing fit can
+    bridge that: it would fold the mesh or report a motion the lungs never made."""
+    fraction = overlap_fraction(ee_mask, ee_geometry, ei_mask, ei_geometry)
+    if fraction < WARN_OVERLAP:
+        shift = sampled_voxel_centres_lps(ei_mask, ei_geometry).mean(0) - sampled_voxel_centres_lps(
+            ee_mask, ee_geometry).mean(0)
+        rounded = np.round(shift) + 0.0  # no "-0"
+        what = (f"only {100 * fraction:.0f} % of the EE lung lies inside the EI lung (the EI lung's centre is "
+                f"{np.linalg.norm(shift):.0f} mm from the EE lung's, EI - EE = "
+                f"({rounded[0]:+.0f}, {rounded[1]:+.0f}, {rounded[2]:+.0f}) mm LPS)")
+        if fraction < MIN_OVERLAP:
+            raise InputError(f"the EE and EI masks are not in one patient frame: {what}. Check the origin and "
+                             "direction of each file (overlaid in a viewer the lungs should nearly coincide); "
+                             "the fit models breathing, not the alignment of unrelated scans")
+        log.warning("%s; check that both masks are in one patient frame", what)
+    return fraction
 
 
 def _spacing_kji(geometry: ImageGeometry) -> np.ndarray:

@@ -377,6 +377,7 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
     Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
     ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
     ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
+    masks.check_lungs_overlap(ee_mask, ee_geometry, ei_mask, ei_geometry)
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
     size = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm)[0] or size
     out = []
@@ -388,6 +389,15 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
                      tuple(round(x, 3) for x in geometry.spacing))
         out += [mask, geometry]
     return tuple(out)
+
+
+def _unfolding_fine_steps(fine: str) -> str:
+    """The fine steps to suggest after ``fine`` folded the mesh: the hyperelastic step, which
+    cannot invert an element, and the pressure field, which guards against folds; not the one
+    that just folded it."""
+    steps = [f"--fine {name}{note}, " for name, note in (("hyperelastic", " (it cannot invert an element)"),
+                                                         ("pressure-field", "")) if name != fine]
+    return "".join(steps)
 
 
 def _element_statistics(fields: dict[str, np.ndarray], volumes: np.ndarray,
@@ -597,7 +607,7 @@ def register(
     if n_inverted and not options.allow_inverted:
         raise InputError(
             f"{n_inverted} elements are inverted (J <= 0) after the '{options.fine}' fit: the surface "
-            "correspondence folded the mesh; use --fine pressure-field, a larger --mesh-size, or "
+            f"correspondence folded the mesh; use {_unfolding_fine_steps(options.fine)}a larger --mesh-size, or "
             "--allow-inverted to keep the result anyway")
     stages.start("stress")  # with --material neo-hookean, also the interior re-solve
     material_info = {}

@@ -561,9 +561,13 @@ def bad_inputs(phantom_dir, tmp_path_factory) -> dict[str, Path]:
     far = ImageGeometry(geometry.size, geometry.spacing, tuple(np.asarray(geometry.origin) + 500.0),
                         geometry.direction)
     io.write_image(folder / "far_ct.nii.gz", np.zeros(far.array_shape, np.float32), far)
+    ei, _ = io.read_mask(phantom_dir / "ei_mask.nii.gz")
+    io.write_image(folder / "far_ei.nii.gz", ei.astype(np.uint8), far)  # a wrong origin: 500 mm off in x, y, z
+    io.write_image(folder / "probability_ei.nii.gz", 0.9 * ei.astype(np.float32), geometry)
     return {"empty_ei": folder / "empty_ei.nii.gz", "garbage": folder / "garbage.nii.gz",
             "text": folder / "mask.txt", "fixed_right_only": folder / "fixed_right_only.nii.gz",
-            "far_ct": folder / "far_ct.nii.gz"}
+            "far_ct": folder / "far_ct.nii.gz", "far_ei": folder / "far_ei.nii.gz",
+            "probability_ei": folder / "probability_ei.nii.gz"}
 
 
 def _case_args(case: str, phantom: Path, out: Path, bad: dict[str, Path]) -> tuple[list[str], str]:
@@ -596,6 +600,13 @@ def _case_args(case: str, phantom: Path, out: Path, bad: dict[str, Path]) -> tup
         args = run_args(phantom, out, "--fine", "none")
         args[args.index("--ct") + 1] = str(bad["far_ct"])
         return args, r"reference grid \(--ct\) holds only 0 % of the EE lung"
+    if case == "ei_in_another_frame":
+        return run_args(phantom, out, ei=bad["far_ei"]), (r"EE and EI masks are not in one patient frame: only 0 % "
+                                                          r"of the EE lung .*\(\+\d{3}, \+\d{3}, \+\d{3}\) mm LPS")
+    if case == "ct_given_as_mask":
+        return run_args(phantom, out, ei=phantom / "ei_ct.nii.gz"), r"ei_ct\.nii\.gz: holds negative values .*--ct"
+    if case == "probability_map_as_mask":
+        return run_args(phantom, out, ei=bad["probability_ei"]), r"probability_ei\.nii\.gz: holds non-integer values"
     if case == "image_fine_without_ei_ct":
         return run_args(phantom, out, "--fine", "image"), r"--fine image needs .*--ct-ei"
     if case == "out_is_the_input_folder":
@@ -605,7 +616,8 @@ def _case_args(case: str, phantom: Path, out: Path, bad: dict[str, Path]) -> tup
 
 @pytest.mark.parametrize("case", ["nu_half", "nu_above", "empty_ei", "not_an_image", "not_an_image_suffix",
                                   "missing_file", "unknown_label", "fixed_one_lung", "mesh_size_negative",
-                                  "ct_not_an_image", "ct_far_from_the_lung",
+                                  "ct_not_an_image", "ct_far_from_the_lung", "ei_in_another_frame",
+                                  "ct_given_as_mask", "probability_map_as_mask",
                                   "out_is_the_input_folder", "image_fine_without_ei_ct"])
 def test_bad_input_exits_2_with_one_line_and_leaves_nothing(case, phantom_dir, bad_inputs, tmp_path, capsys):
     parent = tmp_path / "runs"

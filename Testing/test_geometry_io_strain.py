@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 
 from LungFERegLib import geometry as geo
 from LungFERegLib import io, strain
@@ -77,6 +78,20 @@ def test_read_mask_by_label_and_errors(tmp_path, any_geometry):
     (tmp_path / "x.txt").write_text("hello")
     with pytest.raises(io.InputError, match="not a supported image"):
         io.read_mask(tmp_path / "x.txt")
+    # a CT in HU: every non-zero voxel would be "lung"; with a label, negative labels are fine
+    io.write_image(tmp_path / "ct.nii.gz", np.where(labels > 0, -850, -1000).astype(np.int16), any_geometry)
+    with pytest.raises(io.InputError, match=r"ct\.nii\.gz: holds negative values \(down to -1000\)"):
+        io.read_mask(tmp_path / "ct.nii.gz")
+    assert io.read_mask(tmp_path / "ct.nii.gz", label=-850)[0].sum() == (labels > 0).sum()
+    # a probability map is refused; a float mask of whole numbers is read as one
+    io.write_image(tmp_path / "p.nii.gz", 0.75 * labels.astype(np.float32), any_geometry)
+    with pytest.raises(io.InputError, match=r"p\.nii\.gz: holds non-integer values \(0 to 1\.5\).*threshold"):
+        io.read_mask(tmp_path / "p.nii.gz")
+    io.write_image(tmp_path / "f.nii.gz", labels.astype(np.float32), any_geometry)
+    np.testing.assert_array_equal(io.read_mask(tmp_path / "f.nii.gz")[0], labels > 0)
+    sitk.WriteImage(sitk.Image([5, 6], sitk.sitkUInt8), str(tmp_path / "flat.nii.gz"))
+    with pytest.raises(io.InputError, match=r"flat\.nii\.gz: expected a 3-D image, got 2-D"):
+        io.read_mask(tmp_path / "flat.nii.gz")
 
 
 def test_field_gradient_exact_for_affine_map(any_geometry):

@@ -162,3 +162,30 @@ def test_coarsened_mask_keeps_volume_and_place(spacing, direction):
     assert same is mask and sg is g
     with pytest.raises(InputError, match="block factors"):
         masks.coarsened(mask, g, (0, 1, 1))
+
+
+def test_overlap_of_one_lung_on_two_grids_is_complete_and_of_a_far_copy_nil(caplog):
+    """The same sphere sampled on an LPS grid and on an oblique anisotropic one overlaps itself
+    (up to the voxels along its surface, where the two samplings differ); moved by 3 radii it
+    does not overlap at all and is refused with the offset in LPS; moved by 0.8 radii it is
+    accepted with a warning."""
+    radius = 20.0
+    a, ga, _ = sphere_mask(radius, (1.5, 1.5, 1.5), IDENTITY)
+    b, gb, _ = sphere_mask(radius, (1.1, 1.9, 1.4), OBLIQUE)
+    assert masks.overlap_fraction(a, ga, b, gb) > 0.9 and masks.overlap_fraction(b, gb, a, ga) > 0.9
+    offset = np.array([0.0, 0.0, 3.0 * radius])
+    far = ImageGeometry(gb.size, gb.spacing, tuple(np.asarray(gb.origin) + offset), gb.direction)
+    assert masks.overlap_fraction(a, ga, b, far) == 0.0
+    with pytest.raises(InputError, match=r"not in one patient frame: only 0 % .*\(\+0, \+0, \+60\) mm LPS"):
+        masks.check_lungs_overlap(a, ga, b, far)
+    near = ImageGeometry(gb.size, gb.spacing, tuple(np.asarray(gb.origin) + offset * 0.8 / 3.0), gb.direction)
+    fraction = masks.overlap_fraction(a, ga, b, near)
+    assert masks.MIN_OVERLAP < fraction < masks.WARN_OVERLAP  # two spheres 0.8 r apart: 0.42 analytically
+    assert fraction == pytest.approx(1 - 3 * 0.4 / 2 + 0.4 ** 3 / 2, abs=0.05)
+    with caplog.at_level("WARNING", logger="LungFERegLib.masks"):
+        assert masks.check_lungs_overlap(a, ga, b, near) == fraction
+    assert "one patient frame" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="LungFERegLib.masks"):
+        masks.check_lungs_overlap(a, ga, b, gb)
+    assert not caplog.text

@@ -605,7 +605,8 @@ def test_neo_hookean_material_after_the_image_step_and_with_regional_stiffness(c
 
 
 def test_neo_hookean_material_refuses_inverted_elements_and_field_spacing_is_checked(cases, monkeypatch):
-    """--allow-inverted keeps a folded linear result, but the neo-Hookean model is undefined there:
+    """A folded result is refused, naming the fine steps that do not fold. --allow-inverted keeps
+    it, but the neo-Hookean model is undefined there:
     refused with a message naming both options. --field-spacing finer than the mesh, or with a
     fine step that has no pressure field, is refused before any work."""
     case = cases("lps")
@@ -623,6 +624,10 @@ def test_neo_hookean_material_refuses_inverted_elements_and_field_spacing_is_che
     folded = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                                RegistrationOptions(**options), fixed_mask=case.fixed_mask)
     assert folded.summary["mesh"]["inverted_elements"] > 0
+    with pytest.raises(InputError, match=r"inverted \(J <= 0\) after the 'none' fit: .* use --fine hyperelastic "
+                                         r"\(it cannot invert an element\), --fine pressure-field, a larger"):
+        pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                          RegistrationOptions(mesh_size_mm=COARSE, fine="none"), fixed_mask=case.fixed_mask)
     with pytest.raises(InputError, match="--allow-inverted cannot be combined with --material neo-hookean"):
         pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                           RegistrationOptions(material="neo-hookean", **options), fixed_mask=case.fixed_mask)
