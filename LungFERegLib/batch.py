@@ -143,7 +143,7 @@ def summary_row(case: BatchCase, out: Path, summary: dict | None, status: str, e
 
 
 def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = False, progress=None,
-                   threads: int | None = None) -> dict:
+                   threads: int | None = None, export_suffixes: tuple[str, ...] = ()) -> dict:
     """Run one case into ``out_dir / case.subject``; never raises for a failing case.
 
     Returns the summary row: status "ok", "input_error" (bad input: the message says what to fix)
@@ -151,6 +151,7 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
     threads: cap BLAS/OpenMP/MKL threads and LungFEReg's own pools (``threads.budget``) at this many
     during the case; worker processes of a parallel batch get their share of the cores, so that N
     jobs do not each start one PARDISO or assembly thread per core.
+    export_suffixes: also write mesh_ee in these meshio formats (``--export-mesh``).
     """
     from contextlib import nullcontext
 
@@ -170,7 +171,7 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
     try:
         with limits, pools:
             result = cli.run_case(case.ee, case.ei, out, options, ct=case.ct, fixed=case.fixed, ct_ei=case.ct_ei,
-                                  stiffness_map=case.stiffness_map,
+                                  stiffness_map=case.stiffness_map, export_suffixes=export_suffixes,
                                   overwrite=overwrite, progress=progress)
         return summary_row(case, out, result.summary, STATUS_OK, "", time.perf_counter() - t0)
     except InputError as exc:
@@ -183,14 +184,19 @@ def run_batch_case(case: BatchCase, out_dir: Path, options, overwrite: bool = Fa
 
 
 def run_batch(cases: list[BatchCase], out_dir: str | Path, options, jobs: int = 1, overwrite: bool = False,
-              progress=None, on_case_done=None) -> list[dict]:
+              progress=None, on_case_done=None, export_suffixes: tuple[str, ...] = ()) -> list[dict]:
     """Run every case; returns the summary rows in manifest order.
 
     jobs: parallel worker processes (1: in this process, with ``progress`` forwarded to each run).
     on_case_done(row, n_done, n_total): called as each case finishes (in this process).
+    export_suffixes: also write each case's mesh_ee in these meshio formats; checked before any case.
     """
     if jobs < 1:
         raise InputError(f"--jobs must be at least 1 (got {jobs})")
+    from .mesh_io import export_format
+
+    for suffix in export_suffixes:
+        export_format(suffix)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict] = {}
@@ -202,7 +208,7 @@ def run_batch(cases: list[BatchCase], out_dir: str | Path, options, jobs: int = 
 
     if jobs == 1 or len(cases) == 1:
         for case in cases:
-            done(run_batch_case(case, out_dir, options, overwrite, progress))
+            done(run_batch_case(case, out_dir, options, overwrite, progress, export_suffixes=export_suffixes))
     else:
         from .threads import worker_share
 
@@ -210,8 +216,8 @@ def run_batch(cases: list[BatchCase], out_dir: str | Path, options, jobs: int = 
         share = worker_share(workers)
         context = multiprocessing.get_context("spawn")  # no fork of a process holding BLAS/VTK threads
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            futures = {pool.submit(run_batch_case, case, out_dir, options, overwrite, None, share): case
-                       for case in cases}
+            futures = {pool.submit(run_batch_case, case, out_dir, options, overwrite, None, share, export_suffixes):
+                       case for case in cases}
             for future in concurrent.futures.as_completed(futures):
                 case = futures[future]
                 try:
@@ -267,6 +273,8 @@ def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
                         help="cases run in parallel worker processes (default 1: in this process)")
     parser.add_argument("--overwrite", action="store_true", help="replace non-empty subject output folders")
+    parser.add_argument("--export-mesh", nargs="+", default=[], metavar="SUFFIX",
+                        help="also write each subject's mesh_ee in these meshio formats, e.g. .inp (Abaqus) .msh")
     _add_run_options(parser)
     add_regional_stiffness_option(parser)
 
@@ -310,7 +318,7 @@ def batch_command(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     progress = ProgressBar(not quiet) if args.jobs == 1 else None
     rows = run_batch(cases, args.out, options, jobs=args.jobs, overwrite=args.overwrite, progress=progress,
-                     on_case_done=report)
+                     on_case_done=report, export_suffixes=tuple(args.export_mesh))
     extra = {"manifest": str(Path(args.manifest).resolve()), "options": asdict(options), "jobs": args.jobs,
              "wall_time_s": round(time.perf_counter() - t0, 3), "python": platform.python_version()}
     csv_path, _ = write_batch_summary(rows, args.out, extra)

@@ -11,6 +11,7 @@ import csv
 import json
 from pathlib import Path
 
+import meshio
 import numpy as np
 import pytest
 
@@ -107,7 +108,11 @@ def test_manifest_stiffness_map_column_reaches_the_run(cases, tmp_path):
 
 def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):
     out = tmp_path / "out"
-    status = batch.batch_command(_parse([str(cases["manifest"]), "--out", str(out), *RUN_OPTIONS]))
+    with pytest.raises(InputError, match="meshio cannot write '.xyz'"):  # before any case runs
+        batch.batch_command(_parse([str(cases["manifest"]), "--out", str(out), "--export-mesh", ".xyz", *RUN_OPTIONS]))
+    assert not out.exists()
+    status = batch.batch_command(_parse([str(cases["manifest"]), "--out", str(out), "--export-mesh", ".msh",
+                                         *RUN_OPTIONS]))
     assert status == 1  # gamma fails
 
     rows = _read_csv(out / "batch_summary.csv")
@@ -132,6 +137,8 @@ def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):
         assert float(row["strain_zz_mean"]) > 0 and float(row["time_s"]) > 0
         assert row["fine"] == "none" and row["ei_offset_suggested_HU"] == ""  # no image step, no offset
         assert (out / name / "displacement.nii.gz").exists()
+        exported = meshio.read(out / name / "mesh_ee.msh")
+        assert exported.cells_dict["tetra"].shape[0] == summary["mesh"]["tets"]
     # the stronger vertical stretch of alpha shows in its mean zz strain
     assert float(ok["alpha"]["strain_zz_mean"]) > float(ok["beta"]["strain_zz_mean"])
 
@@ -150,8 +157,9 @@ def test_parallel_jobs_match_the_in_process_run(cases, tmp_path):
     parsed = batch.read_manifest(cases["manifest"])[:2]
     options = cli._options_from(_parse([str(cases["manifest"]), "--out", "x", *RUN_OPTIONS]))
     serial = batch.run_batch(parsed[:1], tmp_path / "serial", options, jobs=1)
-    parallel = batch.run_batch(parsed, tmp_path / "parallel", options, jobs=2)
+    parallel = batch.run_batch(parsed, tmp_path / "parallel", options, jobs=2, export_suffixes=(".inp",))
     assert [r["status"] for r in parallel] == ["ok", "ok"]
+    assert all((tmp_path / "parallel" / name / "mesh_ee.inp").is_file() for name in ("alpha", "beta"))
     assert [r["subject"] for r in parallel] == ["alpha", "beta"]
     for key in ("nodes", "tets", "hausdorff_mm", "hd95_mm", "J_mean"):
         assert parallel[0][key] == pytest.approx(serial[0][key], rel=1e-6)
