@@ -377,7 +377,6 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
     Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
     ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
     ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
-    masks.check_lungs_overlap(ee_mask, ee_geometry, ei_mask, ei_geometry)
     size = options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
     size = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm)[0] or size
     out = []
@@ -548,6 +547,7 @@ def register(
 
     stages.start("masks")
     ee_mask, ee_geometry, ei_mask, ei_geometry = _working_masks(ee_mask, ee_geometry, ei_mask, ei_geometry, options)
+    overlap = masks.check_lungs_overlap(ee_mask, ee_geometry, ei_mask, ei_geometry)
     ee_clean, ee_parts = masks.clean_lung_mask(ee_mask, ee_geometry)
     ei_clean, ei_parts = masks.clean_lung_mask(ei_mask, ei_geometry)
     if ee_parts != ei_parts:
@@ -664,7 +664,7 @@ def register(
                     "hyperelastic_iterations": options.hyperelastic_iterations,
                     "hyperelastic_far_power": options.hyperelastic_far_power},
         "masks": {"ee_components": ee_parts, "ei_components": ei_parts, "ee_volume_mm3": ee_volume,
-                  "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume,
+                  "ei_volume_mm3": ei_volume, "volume_ratio": ei_volume / ee_volume, "ee_inside_ei_fraction": overlap,
                   "working_spacing_mm": {"ee": list(ee_geometry.spacing), "ei": list(ei_geometry.spacing)}},
         "mesh": {"nodes": mesh.n_nodes, "tets": mesh.n_tets, **quality.as_dict(),
                  "inverted_elements": n_inverted, "mesh_inverted_before_fit": quality.inverted_elements,

@@ -373,11 +373,17 @@ def summary_to_table_columns(summary: dict) -> tuple[list[np.ndarray], list[str]
 def run_notes(summary: dict) -> list[str]:
     """What the user should read after a run, for the module's status line (the library logs these
     as warnings, which a GUI user does not see): the HU offset between the CTs that the image step
-    would take, when it is beyond ``image_fit.OFFSET_WARNING_HU`` and was not fitted, and inverted
-    elements kept by ``allow_inverted``. Returns short sentences, possibly none."""
+    would take, when it is beyond ``image_fit.OFFSET_WARNING_HU`` and was not fitted, inverted
+    elements kept by ``allow_inverted``, and EE and EI lungs that overlap less than breathing
+    makes them (``masks.WARN_OVERLAP``). Returns short sentences, possibly none."""
     from .image_fit import OFFSET_WARNING_HU
+    from .masks import WARN_OVERLAP
 
     notes = []
+    overlap = summary.get("masks", {}).get("ee_inside_ei_fraction")
+    if overlap is not None and overlap < WARN_OVERLAP:
+        notes.append(f"Only {100 * overlap:.0f} % of the EE lung lies inside the EI lung; check that both "
+                     "segmentations are in one patient frame.")
     info = summary.get("loads", {}).get("fine_info") or {}
     suggested = info.get("ei_offset_suggested_HU")
     if suggested is not None and info.get("ei_offset_HU") is None and abs(suggested) > OFFSET_WARNING_HU:

@@ -170,6 +170,7 @@ def test_summary_keys_and_values(summary):
     assert mesh["nodes"] > 0 and mesh["tets"] > mesh["nodes"]
     assert mesh["inverted_elements"] == 0
     assert 0.0 < mesh["min_dihedral_deg"] < 70.6
+    assert 0.9 < summary["masks"]["ee_inside_ei_fraction"] <= 1.0  # breathing: EE mostly inside EI (0.97)
     err = summary["surface_error"]
     for key in ("hausdorff_mm", "hausdorff_percent", "hd95_mm", "mean_mm", "characteristic_length_mm"):
         assert np.isfinite(err[key]) and err[key] >= 0, key

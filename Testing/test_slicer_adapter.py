@@ -360,6 +360,9 @@ def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
     assert sa.run_notes(summary(-29.0, fitted=-29.0)) == []  # fitted: nothing left to advise
     (note,) = sa.run_notes(summary(0.0, inverted=3))
     assert note.startswith("3 elements are inverted")
+    assert sa.run_notes({**summary(0.0), "masks": {"ee_inside_ei_fraction": 0.97}}) == []
+    (note,) = sa.run_notes({**summary(0.0), "masks": {"ee_inside_ei_fraction": 0.6}})
+    assert note.startswith("Only 60 % of the EE lung lies inside the EI lung")
 
 
 def test_field_spacing_from_the_gui():
