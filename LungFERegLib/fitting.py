@@ -22,6 +22,9 @@ Fine steps (on top of the coarse solution):
   as correspondences update.
 - ``displacement``: the paper's: prescribe every boundary node's displacement toward its closest EI
   point, the correction smoothed over the surface, and solve for the interior.
+- ``hyperelastic``: the sliding springs, forward then both ways, on the compressible neo-Hookean
+  model, by projected Newton with a line search that admits no inverted element; it stops once
+  its energy settles and keeps its least-energy state (``fine_hyperelastic``).
 
 All positions LPS mm; tractions in kPa (positive pulls outward); displacements mm.
 """
@@ -367,16 +370,15 @@ def unit_solutions(solver, patterns: list[LoadPattern], n_nodes: int) -> np.ndar
 
 
 def fit_loads(solver, mesh: TetMesh, patterns: list[LoadPattern], surf: SurfaceNodes,
-              target: TargetSurface, base_displacement: np.ndarray | None = None,
-              regularisation: float = 0.0, shifts: bool = False, progress: Progress | None = None,
+              target: TargetSurface, shifts: bool = False, progress: Progress | None = None,
               **kwargs) -> FitResult:
-    """Solve each pattern once, then fit the magnitudes (see ``fit_magnitudes``).
+    """Solve each pattern once, then fit the magnitudes from zero displacement (see
+    ``fit_magnitudes``, which takes ``kwargs``).
     shifts: also fit a rigid translation of each lung (``translation_modes``), reported in
     ``info["hilum_shift_mm"]``; otherwise the fixed region stays where it is in the EE scan."""
-    base = np.zeros((mesh.n_nodes, 3)) if base_displacement is None else base_displacement
     columns = _fit_columns(mesh, patterns, unit_solutions(solver, patterns, mesh.n_nodes), shifts)
     units, names, lower, upper, regularised, shift_names = columns
-    result = fit_magnitudes(base, units, names, lower, upper, surf, target, regularisation=regularisation,
+    result = fit_magnitudes(np.zeros((mesh.n_nodes, 3)), units, names, lower, upper, surf, target,
                             regularised=regularised, progress=progress, **kwargs)
     return _split_shifts(result, shift_names) if shifts else result
 
@@ -420,15 +422,17 @@ def fine_pressure_field(solver, mesh: TetMesh, regions: BoundaryRegions, surf: S
     columns = _fit_columns(mesh, patterns, unit_solutions(solver, patterns, mesh.n_nodes), shifts)
     units, names, lower, upper, regularised, shift_names = columns
     weight = regularisation
-    for _ in range(5):
+    for attempt in range(5):
         result = fit_magnitudes(coarse.displacement, units, names, lower, upper, surf, target,
                                 regularisation=weight, max_iterations=15, progress=progress,
                                 regularised=regularised)
         n_inverted = inverted_elements(mesh, result.displacement)
-        if n_inverted == 0:
+        if n_inverted == 0 or attempt == 4:
             break
         log.info("pressure field: %d inverted elements at regularisation %.1e, raising it", n_inverted, weight)
         weight *= 10.0
+    if n_inverted:
+        log.warning("pressure field: %d inverted elements remain at regularisation %.1e", n_inverted, weight)
     if shifts:
         _split_shifts(result, shift_names, earlier=coarse.info.get("hilum_shift_mm"))
     result.info.update(n_basis=len(patterns), basis_spacing_mm=spacing_mm, regularisation=weight)
@@ -591,7 +595,9 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
     """Sliding (point-to-plane) penalty springs: minimise 1/2 u'Ku - f'u + 1/2 alpha sum_s A_s
     (n_s . (x_s - q_s))^2, with f the coarse load, q_s and n_s the nearest EI point and normal;
     re-linearised ``iterations`` times (one factorisation of K + alpha S each). When an update
-    would invert elements, alpha is halved (up to five times) before giving up on that update."""
+    would invert elements, alpha is halved (up to four times, the softer alpha kept for the later
+    updates); when every try folds, the last unfolded state is returned. ``info["spring_kPa_per_mm"]``
+    is the alpha of the last accepted update."""
     tree = target.tree
     fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
     u = coarse.displacement.copy()
@@ -599,17 +605,21 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
     history = [coarse.rms_residual_mm]
     stiffness = stiffness_kpa_per_mm
     for _ in range(iterations):
-        for _ in range(5):  # softer springs while the correspondence would fold the mesh
-            penalty, pull = surface_spring_system(u, surf, target, tree, mesh.n_nodes, spring=stiffness * surf.areas)
+        trial_stiffness = stiffness
+        for attempt in range(5):  # softer springs while the correspondence would fold the mesh
+            penalty, pull = surface_spring_system(u, surf, target, tree, mesh.n_nodes,
+                                                  spring=trial_stiffness * surf.areas)
             solver = mechanics.make_solver(matrix + penalty, fixed_dofs, method=method, points=mesh.points)
             trial = solver.solve(coarse_load + pull, prescribed=hilum).reshape(-1, 3)
-            if inverted_elements(mesh, trial) == 0:
+            folded = inverted_elements(mesh, trial) > 0
+            if not folded or attempt == 4:
                 break
-            log.info("springs: inverted elements at %.3g kPa/mm, halving the spring stiffness", stiffness)
-            stiffness *= 0.5
-        else:
-            break  # keep the last unfolded state
-        u = trial
+            log.info("springs: inverted elements at %.3g kPa/mm, halving the spring stiffness", trial_stiffness)
+            trial_stiffness *= 0.5
+        if folded:
+            log.info("springs: the update folds the mesh even with softer springs; keeping the last unfolded state")
+            break
+        u, stiffness = trial, trial_stiffness
         history.append(surface_plane_rms(u, surf, target, tree))
     return FitResult(u, {}, len(history) - 1, history[-1], history, {"spring_kPa_per_mm": stiffness})
 

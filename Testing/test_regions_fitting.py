@@ -585,3 +585,56 @@ def test_line_of_sight_and_far_power_pull_the_surface_further_into_a_narrow_rece
     assert fitting.inverted_elements(mesh, boosted.displacement) == 0
     assert boosted.info["far_power"] == 4.0 and uniform.info["far_power"] == 0.0
     assert uniform.info["line_of_sight"] and not planes.info["line_of_sight"]
+
+
+def _folds_first(monkeypatch, calls: int):
+    """Make ``fitting.inverted_elements`` report a fold for its first ``calls`` calls (all of
+    them for a negative count) and count truly afterwards: drives the softening branches of the
+    fine steps, whose real folds need meshes too large for a unit test."""
+    real = fitting.inverted_elements
+    seen = []
+
+    def counting(mesh, displacement):
+        seen.append(1)
+        return 7 if calls < 0 or len(seen) <= calls else real(mesh, displacement)
+
+    monkeypatch.setattr(fitting, "inverted_elements", counting)
+
+
+def test_springs_softened_by_a_fold_report_the_stiffness_behind_their_result(fitted_case, monkeypatch):
+    """Two folding tries halve the springs twice; the result is then the one of springs a quarter
+    as stiff from the start, and the summary's stiffness says so. When every try folds, the coarse
+    state comes back with the stiffness it was given."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    _, target, surf, coarse, load = bump_case(fitted_case)
+    stiffness = mechanics.assemble_stiffness(mesh, 1.0, 0.3)
+    args = (stiffness, mesh, labelled, surf, target, coarse, load)
+    plain = fitting.fine_springs(*args, stiffness_kpa_per_mm=1 / 12, iterations=2)
+    _folds_first(monkeypatch, 2)
+    softened = fitting.fine_springs(*args, stiffness_kpa_per_mm=1 / 3, iterations=2)
+    assert softened.info["spring_kPa_per_mm"] == pytest.approx(1 / 12)
+    np.testing.assert_allclose(softened.displacement, plain.displacement, atol=1e-9)
+    _folds_first(monkeypatch, -1)
+    stuck = fitting.fine_springs(*args, stiffness_kpa_per_mm=1 / 3, iterations=2)
+    np.testing.assert_array_equal(stuck.displacement, coarse.displacement)
+    assert stuck.info["spring_kPa_per_mm"] == pytest.approx(1 / 3) and stuck.history == [coarse.rms_residual_mm]
+
+
+def test_pressure_field_reports_the_regularisation_it_used_and_warns_of_folds_it_kept(fitted_case, monkeypatch,
+                                                                                    caplog):
+    """The Tikhonov weight grows tenfold per folding try, at most four times; the summary's weight is
+    the one of the returned fit (the same fit as one started at that weight) and folds left over are
+    a warning."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    _, target, surf, coarse, _ = bump_case(fitted_case)
+    args = (solver, mesh, labelled, surf, target, coarse)
+    direct = fitting.fine_pressure_field(*args, spacing_mm=12.0, regularisation=1e-1)
+    _folds_first(monkeypatch, 2)
+    raised = fitting.fine_pressure_field(*args, spacing_mm=12.0, regularisation=1e-3)
+    assert raised.info["regularisation"] == pytest.approx(1e-1)
+    np.testing.assert_allclose(raised.displacement, direct.displacement, atol=1e-9)
+    _folds_first(monkeypatch, -1)
+    with caplog.at_level("WARNING", logger="LungFERegLib.fitting"):
+        kept = fitting.fine_pressure_field(*args, spacing_mm=12.0, regularisation=1e-3)
+    assert kept.info["regularisation"] == pytest.approx(1e1)
+    assert "7 inverted elements remain at regularisation 1.0e+01" in caplog.text
