@@ -84,13 +84,16 @@ def sample_with_gradient(image: np.ndarray, geometry: ImageGeometry, points_lps:
                          gradients: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """Trilinear value (p,) and world-axis (LPS) gradient (p, 3) of an image (k, j, i) at points
-    (p, 3) LPS mm. Points outside the grid take the nearest border value (zero gradient there).
+    (p, 3) LPS mm. Points outside the grid take the nearest border value, so the derivative along
+    each index axis on which a point lies beyond the grid is zero, as that value is constant there.
     gradients: ``index_gradients(image)``, computed here when not given."""
     ijk = geometry.lps_to_index(points_lps)
     coords = ijk[:, ::-1].T  # map_coordinates wants (k, j, i)
     value = ndimage.map_coordinates(image, coords, order=1, mode="nearest")
     d_index = np.stack([ndimage.map_coordinates(d, coords, order=1, mode="nearest")
                         for d in (gradients or index_gradients(image))], axis=1)
+    beyond = (ijk < 0) | (ijk > np.asarray(geometry.size) - 1)  # (p, 3) in (i, j, k) order
+    d_index[beyond] = 0.0
     a = geometry.direction_matrix @ np.diag(geometry.spacing)  # x = A ijk
     return value, d_index @ np.linalg.inv(a)  # dI/dx = dI/dijk  dijk/dx
 
@@ -279,7 +282,8 @@ def fine_image(
     max_voxels: above this many lung voxels the image term uses a fixed-seed random sample of
     them (as registration packages sample a percentage), so a clinical CT with millions of lung
     voxels costs no more memory and time per iteration than this many.
-    Returns the fitted u (n, 3) LPS mm."""
+    Returns a FitResult: the fitted u (n, 3) LPS mm, and in ``info`` the HU offset, the levels'
+    iterations and the intensity mismatch."""
     counts = ((iterations_per_level,) * len(levels_mm) if isinstance(iterations_per_level, int)
               else tuple(iterations_per_level))
     if len(counts) != len(levels_mm):

@@ -24,6 +24,36 @@ from LungFERegLib.strain import strain_measures
 from test_mechanics import OBLIQUE, box_mesh, rotation, transformed
 
 
+# ----------------------------------------------------------------------------- image sampling
+
+def test_sampled_gradient_is_the_world_gradient_inside_and_follows_the_clamped_value_outside(any_geometry):
+    """On a linear image I = c . x (LPS) the sampled gradient is c wherever the trilinear value is
+    exact; beyond the grid the value is the border's, and the gradient is the derivative of that
+    clamped value (zero along the axes the point is beyond), checked by central differences."""
+    from LungFERegLib.image_fit import sample_with_gradient
+
+    c = np.array([0.3, -0.7, 1.1])
+    image = any_geometry.voxel_centres_lps() @ c
+    size = np.asarray(any_geometry.size, dtype=float)
+    rng = np.random.default_rng(5)
+    inside = any_geometry.index_to_lps(rng.uniform(0.5, size - 1.5, size=(50, 3)))
+    value, gradient = sample_with_gradient(image, any_geometry, inside)
+    np.testing.assert_allclose(value, inside @ c, atol=1e-9)
+    np.testing.assert_allclose(gradient, np.broadcast_to(c, gradient.shape), atol=1e-9)
+    # beyond the grid along i only (j, k inside), and beyond along all three axes
+    ijk = np.array([[size[0] + 2.0, 0.5 * size[1], 0.5 * size[2]], [-3.0, -2.5, size[2] + 4.0]])
+    outside = any_geometry.index_to_lps(ijk)
+    _, gradient = sample_with_gradient(image, any_geometry, outside)
+    step = 1e-3
+    for axis in range(3):
+        offset = np.zeros(3)
+        offset[axis] = step
+        plus, _ = sample_with_gradient(image, any_geometry, outside + offset)
+        minus, _ = sample_with_gradient(image, any_geometry, outside - offset)
+        np.testing.assert_allclose(gradient[:, axis], (plus - minus) / (2 * step), atol=1e-6)
+    np.testing.assert_allclose(gradient[1], 0.0, atol=1e-12)  # beyond on every axis: constant
+
+
 # ----------------------------------------------------------------------------- gradient jumps
 
 def test_gradient_jumps_vanish_for_affine_fields_only():
