@@ -218,7 +218,8 @@ def stencil_table() -> tuple[np.ndarray, np.ndarray]:
     """Template table: (refs (12, 81, 3, 4) int8 with -1 padding, counts (12, 81) int8).
 
     Sign code of a lattice tet: sum_v (sign_v + 1) * 3**v with signs -1 (in), 0, +1 (out).
-    Count -1 marks the all-zero tet (kept or not by the caller).
+    The all-zero tet (all four vertices warped onto the surface) counts 0: it is dropped, as in the
+    paper.
     """
     types = _lattice_tet_types()
     refs = -np.ones((len(types), 81, 3, 4), dtype=np.int8)
@@ -228,7 +229,7 @@ def stencil_table() -> tuple[np.ndarray, np.ndarray]:
         for code in range(81):
             signs = tuple(((code // 3 ** v) % 3) - 1 for v in range(4))
             tets = _stencil(geom, signs)
-            counts[t, code] = -1 if all(s == 0 for s in signs) else len(tets)
+            counts[t, code] = 0 if all(s == 0 for s in signs) else len(tets)
             for n, tet in enumerate(tets):
                 refs[t, code, n] = tet
     return refs, counts
@@ -337,15 +338,11 @@ def _lattice_for(phi: np.ndarray, geometry: ImageGeometry, h: float) -> _Lattice
 
 
 def mesh_level_set(phi: np.ndarray, geometry: ImageGeometry, size_mm: float,
-                   progress: ProgressCallback | None = None,
-                   keep_surface_tets: bool = False) -> TetMesh:
+                   progress: ProgressCallback | None = None) -> TetMesh:
     """Isosurface-stuffing tet mesh of {phi < 0}.
 
     phi: (k, j, i) level set in mm on ``geometry`` (negative inside, ~signed distance).
     size_mm: BCC lattice spacing h (mm): interior tets have edges h and sqrt(3)/2 h.
-    keep_surface_tets: also output lattice tets whose four vertices were all warped onto the
-    surface when phi is negative at their centroid (slightly more volume, may lower the minimum
-    dihedral angle below the paper's bound); default False, as in the paper.
     Returns a TetMesh (points (n, 3) LPS mm, tets (m, 4) positively oriented), only used nodes.
     """
     started = time.perf_counter()
@@ -427,7 +424,7 @@ def mesh_level_set(phi: np.ndarray, geometry: ImageGeometry, size_mm: float,
         k2_sl = tuple(slice(k2_off[q], k2_off[q] + lim[q]) for q in range(3))
         code = ((sign_c[a_sl] + 1) + 3 * (sign_c[b_sl] + 1)
                 + 9 * (sign_k[k1_sl] + 1) + 27 * (sign_k[k2_sl] + 1)).astype(np.int16)
-        wanted = keep_code[ttype][code] | ((counts[ttype][code] == -1) & keep_surface_tets)
+        wanted = keep_code[ttype][code]
         a, b, c = np.nonzero(wanted)
         ids = np.stack([lat.centre_id(a, b, c),
                         lat.centre_id(a + unit[d][0], b + unit[d][1], c + unit[d][2]),
@@ -439,14 +436,6 @@ def mesh_level_set(phi: np.ndarray, geometry: ImageGeometry, size_mm: float,
     ids = np.concatenate(all_ids).astype(np.int64)
     ttype = np.concatenate(all_type)
     code = np.concatenate(all_code)
-
-    if keep_surface_tets:
-        flat = counts[ttype, code] == -1
-        centroid = points[ids[flat]].mean(axis=1)
-        drop = np.flatnonzero(flat)[sample_level_set(phi, geometry, centroid) >= 0]
-        keep = np.ones(ids.shape[0], dtype=bool)
-        keep[drop] = False
-        ids, ttype, code = ids[keep], ttype[keep], code[keep]
 
     # Node ids: lattice vertices 0..n_vertices-1, cut point q -> n_vertices + q.
     slots = np.empty((ids.shape[0], 10), dtype=np.int64)
@@ -461,7 +450,7 @@ def mesh_level_set(phi: np.ndarray, geometry: ImageGeometry, size_mm: float,
         else:
             pos, found = np.zeros(key.size, dtype=np.int64), np.zeros(key.size, dtype=bool)
         slots[:, 4 + n] = np.where(found, n_vertices + pos, -1)
-    n_out = np.abs(counts[ttype, code]).astype(np.int64)
+    n_out = counts[ttype, code].astype(np.int64)
     pieces = []
     for k in range(3):
         sel = np.flatnonzero(n_out > k)

@@ -5,8 +5,10 @@ Every boundary facet gets one code:
 =====  ============  ==========================================================
 code   name          meaning
 =====  ============  ==========================================================
-0      free          no load, no support (only by override)
-1      fixed         airways / hilum: displacement held at zero
+0      free          no load, no support (reserved: no rule assigns it)
+1      fixed         airways / hilum: displacement held at zero; with ``hilum``
+                     translate at its lung's fitted rigid shift, and deform
+                     releases it in the hyperelastic step
 2      diaphragm     base of the lung, pulled caudally by the diaphragm
 3      rib_cage      lateral, anterior, posterior and apical pleura
 4      mediastinal   medial surface facing the heart and the other lung
@@ -22,13 +24,12 @@ disc of ``normal_radius_mm`` so staircase or lattice normals do not decide the l
    of the whole mesh) and the facet lies in the medial half of its lung (when both lungs form one
    mesh, as touching masks do: the medial half of its side of the midline);
 3. rib cage: everything else.
-4. fixed: facets within ``fixed_tolerance_mm`` of the fixed-region mask when one is given;
+4. fixed: facets within half a mesh size of the fixed-region mask when one is given;
    otherwise (a reported fallback) each lung's mediastinal facets within ``hilum_radius_mm`` of the
    point of its mediastinal surface nearest the area-weighted centre of that surface — where the
    main bronchus and vessels enter (one hilum per side of the midline when both lungs form one mesh).
 
-Overrides: a diaphragm mask relabels the facets it touches as diaphragm; a label image relabels
-facets by the code found at their centroid (values 0-4, others ignored).
+Override: a diaphragm mask relabels the facets within half a mesh size of it as diaphragm.
 """
 
 from __future__ import annotations
@@ -197,14 +198,12 @@ def label_boundary(
     fixed_geometry: ImageGeometry | None = None,
     diaphragm_mask: np.ndarray | None = None,
     diaphragm_geometry: ImageGeometry | None = None,
-    label_image: np.ndarray | None = None,
-    label_geometry: ImageGeometry | None = None,
     normal_radius_mm: float | None = None,
     hilum_radius_mm: float | None = None,
 ) -> BoundaryRegions:
     """Label every boundary facet (f, 3) of ``mesh`` (LPS mm) and choose the fixed nodes.
 
-    Masks are boolean (k, j, i) on their own geometry; ``label_image`` holds region codes 0-4.
+    Masks are boolean (k, j, i) on their own geometry.
     Raises InputError when a fixed mask is given but touches no facet of some lung.
     """
     points = mesh.points
@@ -219,11 +218,6 @@ def label_boundary(
         hit = _distance_to_mask_mm(diaphragm_mask, diaphragm_geometry, centroids) <= 0.5 * mesh_size_mm
         labels[hit] = DIAPHRAGM
         notes.append(f"diaphragm mask relabelled {int(hit.sum())} facets")
-    if label_image is not None:
-        codes = label_geometry.nearest_voxel_values(label_image, centroids)
-        valid = np.isin(codes, list(REGION_NAMES))
-        labels[valid] = codes[valid]
-        notes.append(f"label image relabelled {int(valid.sum())} facets")
 
     if fixed_mask is not None:
         if not fixed_mask.any():
