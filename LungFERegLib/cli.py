@@ -1,7 +1,7 @@
-"""The ``lungfereg`` command line: phantom, run, demo, compare.
+"""The ``lungfereg`` command line: phantom, run, demo, compare, batch.
 
 Exit codes: 0 success, 2 bad input (one line on stderr naming the file and the problem),
-1 an unexpected error (with a traceback under --verbose).
+1 an unexpected error (with a traceback under --verbose), 130 when interrupted.
 """
 
 from __future__ import annotations

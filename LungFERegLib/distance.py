@@ -104,8 +104,8 @@ def surface_errors(
     true_points (p, 3), true_triangles (t, 3): the true EI surface, LPS mm.
     pred_triangles: optional (f, 3) triangles over pred_points (the deformed EE boundary facets,
     re-indexed to pred_points); with them the true->pred direction is point-to-surface too.
-    characteristic_length_mm: normaliser for the percentage (the paper: EE lung height,
-    ``lung_height_mm``).
+    characteristic_length_mm: normaliser for the percentage (the paper: the EE lung height; the
+    pipeline passes ``masks.superior_inferior_extent_mm`` of the EE mask).
 
     Returns a dict:
     - ``hausdorff_mm``: node-set Hausdorff between pred_points and true_points (paper eq. 3);

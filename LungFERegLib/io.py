@@ -1,4 +1,4 @@
-"""Image, mesh and field I/O at the edge of the library (SimpleITK, meshio, VTK).
+"""Image and field I/O at the edge of the library (SimpleITK), atomic output files and folders.
 
 Images are read with SimpleITK, which keeps origin, spacing and direction in LPS. Arrays come back
 in (k, j, i) order with an ``ImageGeometry`` beside them. Writers never overwrite their inputs and

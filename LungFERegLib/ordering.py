@@ -1,6 +1,6 @@
 """Fill-reducing orderings for the sparse direct solver: geometric nested dissection.
 
-SuperLU (the only direct solver we ship) orders columns with COLAMD, a minimum-degree heuristic on
+SuperLU (the direct solver where MKL PARDISO is not installed) orders columns with COLAMD, a minimum-degree heuristic on
 the structure of A'A; for 3D finite-element matrices nested dissection gives less fill and larger
 dense supernodes. A subdomain made of disconnected pieces (the two lungs) is split between them
 with no separator; otherwise it is split at the median of the node coordinates along its principal

@@ -18,7 +18,7 @@ Map (EI). ``x_EI = X + u(X)`` with an analytic, smooth, invertible ``u`` (NOT an
     u_lateral   = (Ax x^3 / (x^2 + w^2) V(z), 0, 0)   V = 1 + delta tanh((z_m - z) / Lv)
     u_anterior  = (0, -Ay wy softplus((y_p - y) / wy) V(z), 0)   (towards -y, zero at the spine)
     u_modes     = sum_k a_k sin(k_k . X + phi_k)        (a few long-wavelength random modes)
-    H(X)        = prod_hila (1 - exp(-(|X - h|^2 / sigma_h^2)^2))   (u -> 0 at both hila)
+    H(X)        = prod_hila (1 - exp(-|X - h|^2 / sigma_h^2))   (u -> 0 at both hila)
 
 The breathing amplitudes (D, Ax, Ay) share one scale factor, solved so that the EI/EE lung volume
 ratio (the mean of J = det(I + grad u) over the EE lung) hits a seeded target in [1.34, 1.41].

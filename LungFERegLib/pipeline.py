@@ -84,7 +84,8 @@ class RegistrationOptions:
     # boundary triangles of surface_mesh_size_mm, None: a third of mesh_size_mm; optional package)
     mesher: str = "stuffing"
     surface_mesh_size_mm: float | None = None
-    # hyperelastic step: Newton iterations (the first four with forward springs only); None: 10
+    # hyperelastic step: most Newton iterations (the first four with forward springs only; it stops
+    # earlier once its energy settles); None: fitting.HYPERELASTIC_ITERATIONS (40)
     hyperelastic_iterations: int | None = None
     # hyperelastic step: backward springs of EI points d > one boundary edge e from the surface pull
     # (d / e)^p times harder, so the fit chases its worst points (Hausdorff); 0: all alike

@@ -1,6 +1,7 @@
 """Mesh fields onto an image grid, and image fields at world points.
 
-``locate_voxels`` probes the tet mesh with VTK in the grid's *continuous index frame*: the mesh
+``locate_inside`` (and ``locate_voxels``, its result as dense (k, j, i) arrays) probes the tet
+mesh with VTK in the grid's *continuous index frame*: the mesh
 nodes are mapped to (i, j, k) with ``ImageGeometry.lps_to_index`` and the probe input is an
 axis-aligned ``vtkImageData`` with unit spacing covering the mesh's bounding box. The map from
 LPS to index coordinates is affine, so containment and barycentric coordinates are the same in
@@ -25,7 +26,7 @@ from .mesh import TetMesh, face_neighbours
 from .mesh_io import to_unstructured_grid
 
 #: Probe tolerance in voxel-index units for VTK's search (VTK's tet test itself accepts points up to
-#: 1e-3 outside in parametric coordinates; ``locate_voxels`` corrects that exactly afterwards).
+#: 1e-3 outside in parametric coordinates; ``locate_inside`` corrects that exactly afterwards).
 PROBE_TOLERANCE_INDEX = 1e-7
 #: A voxel centre is inside a tet when all its barycentric coordinates are >= -BARYCENTRIC_TOLERANCE.
 BARYCENTRIC_TOLERANCE = 1e-9

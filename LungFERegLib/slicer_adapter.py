@@ -30,8 +30,10 @@ STRAIN_OUTPUTS = ("xx", "yy", "zz", "xy", "xz", "yz", "J", "e1", "e2", "e3",
 
 _FLIPPED_COMPONENTS = ("xz", "yz")
 
-#: Suffix of a summary key -> unit shown in the table (checked longest first).
+#: Suffix of a summary key -> unit shown in the table (checked in this order, so a longer suffix
+#: comes before the shorter one it ends with).
 _UNIT_SUFFIXES = (
+    ("_kpa_per_mm", "kPa/mm"), ("_hu", "HU"), ("_uj", "uJ"),
     ("_mm3", "mm^3"), ("_mm2", "mm^2"), ("_mm", "mm"), ("_kpa", "kPa"), ("_pa", "Pa"),
     ("_percent", "%"), ("_pct", "%"), ("_deg", "deg"), ("_ms", "ms"), ("_s", "s"),
     ("_ml", "mL"), ("_cm3", "cm^3"),

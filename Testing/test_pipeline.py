@@ -517,7 +517,7 @@ def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs, cap
 
 
 def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
-    """--hyperelastic-iterations sets the number of Newton steps (recorded), must leave at least
+    """--hyperelastic-iterations caps the Newton steps (recorded), must leave at least
     one two-way step after the four forward ones, and is refused with another fine step."""
     case = cases("lps")
     for bad in (4, 2.5, -1):

@@ -288,6 +288,7 @@ def test_summary_to_table_columns_flattens_nested_summary():
         "bounds_mm": [1.0, 2.5],
         "note": None,
         "timings_s": {"mesh": 1.5},
+        "fine_info": {"spring_kPa_per_mm": 0.33, "ei_offset_HU": -3.0, "energy_uJ": [-1.5]},
     }
     columns, names = sa.summary_to_table_columns(summary)
     assert names == ["Quantity", "Value", "Unit"]
@@ -306,7 +307,9 @@ def test_summary_to_table_columns_flattens_nested_summary():
     assert rows["bounds_mm"] == ("[1, 2.5]", "mm")
     assert rows["note"] == ("", "")
     assert rows["timings_s.mesh"] == ("1.5", "s")
-    assert len(rows) == 16
+    assert rows["fine_info.spring_kPa_per_mm"] == ("0.33", "kPa/mm")  # not "mm"
+    assert rows["fine_info.ei_offset_HU"] == ("-3", "HU") and rows["fine_info.energy_uJ"] == ("[-1.5]", "uJ")
+    assert len(rows) == 19
     with pytest.raises(io.InputError):
         sa.summary_to_table_columns([1, 2])
 
