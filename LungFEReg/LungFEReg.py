@@ -753,19 +753,11 @@ def _addMeshModels(result, names) -> dict:
 def _addGridTransform(grid, nodeName):
     """Grid transform whose from-parent (resampling) direction maps EE points X to X + u(X)."""
     node = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLGridTransformNode", nodeName)
-    image = vtk.vtkImageData()
-    image.SetDimensions(*grid.dimensions)
-    image.SetOrigin(*grid.origin_ras)
-    image.SetSpacing(*grid.spacing)
-    image.AllocateScalars(vtk.VTK_DOUBLE, 3)
     transform = slicer.vtkOrientedGridTransform()
     transform.SetGridDirectionMatrix(slicer.util.vtkMatrixFromArray(grid.direction_matrix4()))
-    transform.SetDisplacementGridData(image)
+    transform.SetDisplacementGridData(slicer_adapter.displacement_grid_image(grid))  # vectors filled, tested
     transform.SetInterpolationModeToLinear()
     node.SetAndObserveTransformFromParent(transform)
-    vectors = slicer.util.arrayFromGridTransform(node)
-    vectors[:] = grid.vectors_ras
-    slicer.util.arrayFromGridTransformModified(node)
     node.SetAttribute("LungFEReg.Direction", "from parent (resampling): EE point X -> EI point X + u(X)")
     return node
 

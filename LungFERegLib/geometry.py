@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0])
 
 #: Order of the six independent components of a symmetric tensor, used everywhere.
 TENSOR_COMPONENTS = ("xx", "yy", "zz", "xy", "xz", "yz")
@@ -102,7 +101,8 @@ class ImageGeometry:
 
 
 def lps_to_ras_points(points: np.ndarray) -> np.ndarray:
-    """Points or vectors (..., 3) LPS -> RAS (negate x and y). Its own inverse."""
+    """Points or vectors (..., 3) LPS -> RAS (negate x and y). Its own inverse: ``ras_to_lps_points``
+    is the same function, named for the other direction."""
     out = np.array(points, dtype=float, copy=True)
     out[..., 0] *= -1.0
     out[..., 1] *= -1.0
@@ -112,18 +112,10 @@ def lps_to_ras_points(points: np.ndarray) -> np.ndarray:
 ras_to_lps_points = lps_to_ras_points
 
 
-def lps_to_ras_tensor_components(components: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Symmetric-tensor components keyed by ``TENSOR_COMPONENTS`` (plus any scalar invariants)
-    from LPS to RAS axes: xz and yz change sign, everything else is unchanged. Its own inverse."""
-    return {name: (-value if name in ("xz", "yz") else value) for name, value in components.items()}
-
-
-ras_to_lps_tensor_components = lps_to_ras_tensor_components
-
-
 def lps_to_ras_tensor(tensors: np.ndarray) -> np.ndarray:
     """Full tensors (..., 3, 3) from LPS to RAS axes: T' = P T P with P = diag(-1, -1, 1)."""
-    return LPS_TO_RAS @ np.asarray(tensors) @ LPS_TO_RAS
+    p = np.diag([-1.0, -1.0, 1.0])
+    return p @ np.asarray(tensors) @ p
 
 
 def ras_matrix_to_geometry(ijk_to_ras: np.ndarray, size_ijk: tuple[int, int, int]) -> ImageGeometry:

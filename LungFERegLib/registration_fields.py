@@ -24,7 +24,7 @@ import nibabel as nib
 import numpy as np
 import SimpleITK as sitk
 
-from .geometry import ImageGeometry, lps_to_ras_points, ras_matrix_to_geometry
+from .geometry import ImageGeometry, lps_to_ras_points, ras_matrix_to_geometry, ras_to_lps_points
 from .io import InputError, atomic_file, geometry_of, write_image
 from .resample import sample_field
 from .strain import field_gradient, strain_measures
@@ -52,9 +52,6 @@ NIFTYREG_INTENT_NAME = "NREG_TRANS"
 
 #: points_lps (n, 3) mm -> displacement (n, 3) LPS mm
 PointSampler = Callable[[np.ndarray], np.ndarray]
-
-_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
-
 
 # --------------------------------------------------------------------------------------------
 # Sampling, B-spline evaluation, composition, inversion (pure array functions)
@@ -114,7 +111,7 @@ def _bspline_sampler(control_points_ras: np.ndarray, grid_affine_ras: np.ndarray
     def sample(points_lps: np.ndarray) -> np.ndarray:
         x_ras = lps_to_ras_points(points_lps)
         u_ras = evaluate_bspline_grid(control_points_ras, grid_affine_ras, x_ras) - x_ras
-        return lps_to_ras_points(u_ras)
+        return ras_to_lps_points(u_ras)
 
     return sample
 
@@ -296,7 +293,7 @@ def _read_niftyreg(path: Path, reference_geometry: ImageGeometry | None
     if kind == NIFTYREG_DEFORMATION:
         ijk = np.stack(np.meshgrid(*(np.arange(n) for n in size), indexing="ij"), axis=-1)
         data = data - (ijk @ affine[:3, :3].T + affine[:3, 3])
-    u_lps = lps_to_ras_points(np.transpose(data, (2, 1, 0, 3)))  # RAS -> LPS, (k, j, i, 3)
+    u_lps = ras_to_lps_points(np.transpose(data, (2, 1, 0, 3)))  # (k, j, i, 3)
     return None, np.ascontiguousarray(u_lps), geometry
 
 

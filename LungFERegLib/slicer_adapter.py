@@ -21,7 +21,7 @@ from typing import Any, Iterable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import ImageGeometry, lps_to_ras_points, ras_matrix_to_geometry
+from .geometry import ImageGeometry, lps_to_ras_points, ras_matrix_to_geometry, ras_to_lps_points
 from .io import InputError
 
 #: Order of the strain outputs as the library names them (strain.strain_measures).
@@ -84,7 +84,7 @@ def points_lps_to_ras(points: np.ndarray) -> np.ndarray:
 
 def points_ras_to_lps(points: np.ndarray) -> np.ndarray:
     """Points or vectors (..., 3) RAS mm -> LPS mm (negate x and y). Returns a new float array."""
-    return lps_to_ras_points(points)
+    return ras_to_lps_points(points)
 
 
 def _is_flipped_component(name: str) -> bool:
@@ -188,7 +188,7 @@ def displacement_from_mapped_points_ras(mapped_ras: np.ndarray, geometry: ImageG
     if mapped.shape != (n, 3):
         raise InputError(f"expected {n} mapped points (one per voxel), got shape {mapped.shape}")
     u_ras = mapped - voxel_centres_ras(geometry)
-    return lps_to_ras_points(u_ras).reshape(*geometry.array_shape, 3)
+    return ras_to_lps_points(u_ras).reshape(*geometry.array_shape, 3)
 
 
 # --- markups -> fixed region ---------------------------------------------------------------------
@@ -204,7 +204,7 @@ def markups_ras_to_fixed_mask(points_ras: np.ndarray, radius_mm: float, geometry
         raise InputError("the fixed-region markups contain undefined (NaN) points; remove them")
     if not radius_mm > 0:
         raise InputError(f"fixed-region radius must be > 0 mm, got {radius_mm}")
-    pts_lps = lps_to_ras_points(pts)
+    pts_lps = ras_to_lps_points(pts)
     mask = np.zeros(geometry.array_shape, dtype=bool)
     # Candidate voxels: the index box around each point (a world sphere of radius r spans r / s_a
     # voxels along index axis a for an orthonormal direction matrix).

@@ -8,6 +8,7 @@ import SimpleITK as sitk
 
 from LungFERegLib import geometry as geo
 from LungFERegLib import io, strain
+from LungFERegLib.slicer_adapter import strain_to_ras
 
 
 def test_index_to_lps_matches_simpleitk(any_geometry):
@@ -40,7 +41,7 @@ def test_tensor_frame_change_flips_only_xz_and_yz():
     t = a + np.swapaxes(a, -1, -2)
     t_ras = geo.lps_to_ras_tensor(t)
     comps_lps = strain.tensor_components(t)
-    comps_ras = geo.lps_to_ras_tensor_components(comps_lps)
+    comps_ras = strain_to_ras(comps_lps)  # the sign rule the Slicer adapter applies
     for name, value in strain.tensor_components(t_ras).items():
         np.testing.assert_allclose(value, comps_ras[name])
     np.testing.assert_allclose(strain.principal_strains(t_ras), strain.principal_strains(t))

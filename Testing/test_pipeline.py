@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from LungFERegLib import accuracy, cli, fitting, mechanics, meshing, phantom, pipeline, regions, resample
-from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry, lps_to_ras_points, lps_to_ras_tensor_components
+from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry, lps_to_ras_points
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, facet_normals, node_components
 from LungFERegLib.pipeline import Cancelled, RegistrationOptions
+from LungFERegLib.slicer_adapter import strain_to_ras
 from LungFERegLib.strain import strain_measures
 
 COARSE = 2.0
@@ -95,17 +96,17 @@ def test_lps_and_ras_grids_give_the_same_strain(runs, fine):
 @pytest.mark.parametrize("fine", ["none", "pressure-field"])
 def test_strain_in_ras_axes_flips_xz_and_yz(runs, fine):
     """The strain recomputed from the RAS mesh and RAS displacement equals the LPS strain mapped
-    with lps_to_ras_tensor_components: xz and yz change sign, the rest does not."""
+    with ``slicer_adapter.strain_to_ras``: xz and yz change sign, the rest does not."""
     result = runs("ras", fine=fine)
     mesh_ras = TetMesh(lps_to_ras_points(result.ee_mesh.points), result.ee_mesh.tets)
     strain_ras = strain_measures(mechanics.displacement_gradient(mesh_ras, lps_to_ras_points(result.displacement)))
-    mapped = lps_to_ras_tensor_components({name: result.element_strain[name] for name in (*TENSOR_COMPONENTS, "J")})
+    mapped = strain_to_ras({name: result.element_strain[name] for name in (*TENSOR_COMPONENTS, "J")})
     for name in (*TENSOR_COMPONENTS, "J"):
         np.testing.assert_allclose(strain_ras[name], mapped[name], atol=1e-12, err_msg=name)
     for name in ("xz", "yz"):
         assert np.abs(result.element_strain[name]).max() > 0.01
         np.testing.assert_allclose(strain_ras[name], -result.element_strain[name], atol=1e-12)
-    summary_ras = lps_to_ras_tensor_components(strain_means(result))
+    summary_ras = strain_to_ras(strain_means(result))
     lps = strain_means(runs("lps", fine=fine))
     assert abs(summary_ras["zz"] - lps["zz"]) <= 0.01
     assert abs(summary_ras["xz"] + lps["xz"]) <= 0.01 and abs(summary_ras["yz"] + lps["yz"]) <= 0.01
