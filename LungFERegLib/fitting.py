@@ -182,8 +182,9 @@ def region_load_patterns(mesh: TetMesh, regions: BoundaryRegions, basis: str = "
 
 
 def grid_subsample(points: np.ndarray, spacing: float) -> np.ndarray:
-    """Indices of one point (n, 3) per occupied cube of a grid of cell size ``spacing`` mm: a
-    near-uniform subset about ``spacing`` apart, in linear time."""
+    """Indices of one point (n, 3) per occupied cube of a grid of cell size ``spacing`` mm, the
+    cubes aligned with the points' own axes (LPS here): a near-uniform subset about ``spacing``
+    apart, in linear time."""
     order = np.lexsort(np.floor(points / spacing).T)
     cells = np.floor(points[order] / spacing).astype(np.int64)
     _, first = np.unique(cells, axis=0, return_index=True)
@@ -229,6 +230,8 @@ class SurfaceNodes:
 
 
 def surface_nodes(mesh: TetMesh, regions: BoundaryRegions) -> SurfaceNodes:
+    """The boundary nodes that are not fixed, with their reference positions (b, 3) LPS mm and
+    vertex areas (b,) mm^2: the nodes the surface fits move."""
     areas = vertex_areas(mesh.points, regions.facets)
     nodes = np.setdiff1d(np.unique(regions.facets), regions.fixed_nodes)
     return SurfaceNodes(nodes, mesh.points[nodes], areas[nodes])
@@ -243,8 +246,8 @@ def _sum_by_node(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
 
 def linearised_mismatch(positions: np.ndarray, sensitivities: np.ndarray, surf: SurfaceNodes,
                         target: TargetSurface, target_tree: cKDTree) -> tuple[np.ndarray, np.ndarray, float]:
-    """Point-to-plane residuals at the current surface positions (b, 3) and their derivative with
-    respect to the unknown magnitudes, sensitivities (b, 3, k) = d x_s / d a.
+    """Point-to-plane residuals at the current surface positions (b, 3) LPS mm and their derivative
+    with respect to the unknown magnitudes, sensitivities (b, 3, k) = d x_s / d a (mm per unit).
 
     Returns (jacobian (r, k), residual (r,), rms_mm). The forward terms are one row per EE node.
     The backward terms of all EI vertices whose nearest EE node is s form the quadratic
@@ -295,7 +298,7 @@ def fit_magnitudes(
 ) -> FitResult:
     """Gauss–Newton on the symmetric point-to-plane mismatch for u = u0 + U a.
 
-    base_displacement: (n, 3) mm. unit_displacements: (n, 3, k) mm per kPa. Bounds (k,) in kPa.
+    base_displacement: (n, 3) LPS mm. unit_displacements: (n, 3, k) LPS mm per kPa. Bounds (k,) in kPa.
     regularisation: Tikhonov weight on a, relative to the mean diagonal of J^T J, on the columns
     where ``regularised`` (k,) bool is True (default: all).
     Stops when the largest change of a surface displacement is below tolerance_mm, or when the
@@ -572,10 +575,10 @@ def _toward_sight(normals: np.ndarray, offsets: np.ndarray, reach_mm: float) -> 
 
 def surface_spring_system(displacement: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree,
                           n_nodes: int, spring: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
-    """Point-to-plane springs at the current displacement (n, 3): the quadratic
+    """Point-to-plane springs at the current displacement (n, 3) LPS mm: the quadratic
     sum_s k_s (n_s . (X_s + u_s - q_s))^2 / 2 = u' S u / 2 - r' u + const, with q_s, n_s the nearest
     EI tangent plane. spring: (b,) stiffness per surface node (default: area share A_s / A).
-    Returns (S (3n, 3n), r (3n,))."""
+    Returns (S (3n, 3n), r (3n,)) on dofs interleaved per node (x, y, z)."""
     k = surf.areas / surf.areas.sum() if spring is None else spring
     planes = spring_planes(surf.reference + displacement[surf.nodes], surf, target, tree, k)
     reference = np.zeros((n_nodes, 3))
@@ -584,6 +587,8 @@ def surface_spring_system(displacement: np.ndarray, surf: SurfaceNodes, target: 
 
 
 def surface_plane_rms(displacement: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree) -> float:
+    """Area-weighted RMS distance (mm) from the displaced surface nodes (displacement (n, 3) LPS
+    mm) to the tangent plane of their nearest EI vertex: the forward direction only."""
     x = surf.reference + displacement[surf.nodes]
     return float(np.sqrt(np.average(np.sum((_closest_on_planes(x, target, tree)[0] - x) ** 2, axis=1),
                                     weights=surf.areas)))

@@ -740,7 +740,8 @@ def element_gradient_operators(mesh: TetMesh) -> np.ndarray:
 
 
 def displacement_gradient(mesh: TetMesh, u: np.ndarray, gradients: np.ndarray | None = None) -> np.ndarray:
-    """Displacement gradient (m, 3, 3), du_a/dX_b per element, of nodal u (n, 3) or (3n,) mm.
+    """Displacement gradient (m, 3, 3), du_a/dX_b per element, of nodal u (n, 3) or (3n,) mm, in
+    the mesh's axes (LPS: a, b = x, y, z).
 
     ``gradients`` (m, 4, 3) from ``element_gradient_operators`` may be passed to avoid recomputing.
     """

@@ -99,7 +99,9 @@ def tet_components(tets: np.ndarray) -> tuple[int, np.ndarray]:
 
 
 def facet_normals(points: np.ndarray, facets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (f, 3) and areas (f,) mm^2 of triangles (f, 3)."""
+    """Unit normals (f, 3) and areas (f,) mm^2 of triangles (f, 3) over points (n, 3) mm, in the
+    points' frame (LPS in the library); a normal follows the right-hand rule of its triangle's
+    node order."""
     p = points[facets]
     cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     double_area = np.linalg.norm(cross, axis=1)

@@ -139,7 +139,9 @@ def _distance_to_mask_mm(mask: np.ndarray, geometry: ImageGeometry, points: np.n
 
 def automatic_labels(points: np.ndarray, facets: np.ndarray, facet_lung: np.ndarray,
                      normal_radius_mm: float) -> np.ndarray:
-    """Diaphragm / mediastinal / rib-cage codes (f,) from smoothed normals and position (rules 1-3)."""
+    """Diaphragm / mediastinal / rib-cage codes (f,) from smoothed normals and position (rules 1-3).
+    points (n, 3) LPS mm (the rules read +z as superior and x across the body midline); facets
+    (f, 3) node indices; facet_lung (f,) component of each facet."""
     normals = smoothed_facet_normals(points, facets, normal_radius_mm, facet_lung)
     centroids = points[facets].mean(axis=1)
     midline_x = points.mean(axis=0)[0]
@@ -171,7 +173,8 @@ def automatic_labels(points: np.ndarray, facets: np.ndarray, facet_lung: np.ndar
 
 def automatic_hilum(points: np.ndarray, facets: np.ndarray, labels: np.ndarray,
                     facet_lung: np.ndarray, radius_mm: float) -> np.ndarray:
-    """Boolean (f,) of the facets chosen as the hilum of each lung (rule 4, fallback)."""
+    """Boolean (f,) of the facets chosen as the hilum of each lung (rule 4, fallback). points
+    (n, 3) LPS mm (x across the body midline), facets (f, 3), labels and facet_lung (f,)."""
     _, areas = facet_normals(points, facets)
     centroids = points[facets].mean(axis=1)
     chosen = np.zeros(len(facets), dtype=bool)

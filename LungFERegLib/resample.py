@@ -71,8 +71,8 @@ def _check_mesh(mesh: TetMesh) -> None:
 
 
 def locate_inside(mesh: TetMesh, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Voxel centres inside the mesh, compactly: (flat voxel index (v,) into the (k, j, i) grid,
-    containing tet (v,), barycentric weights (v, 4))."""
+    """Voxel centres inside the mesh (points LPS mm, like the geometry), compactly: (flat voxel
+    index (v,) into the (k, j, i) grid, containing tet (v,), barycentric weights (v, 4))."""
     _check_mesh(mesh)
     empty = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 4)))
     ijk_nodes = geometry.lps_to_index(mesh.points)
@@ -185,7 +185,8 @@ def mesh_to_grid(
     cell_dtype: type = np.float64,
     point_dtype: type = np.float64,
 ) -> tuple[np.ndarray, dict[str, np.ndarray], GriddedCellFields]:
-    """Resample mesh fields onto the voxel centres of a grid.
+    """Resample mesh fields onto the voxel centres of a grid (mesh points and vector fields in LPS
+    mm, like the geometry; arrays returned in (k, j, i[, c]) order).
 
     point_fields: name -> (n,) or (n, c) node values (e.g. displacement (n, 3) mm), interpolated
     linearly inside the containing tet (barycentric, exact for P1 fields).

@@ -302,7 +302,8 @@ def boundary_surface_arrays(points_lps: np.ndarray, facets: np.ndarray, node_val
     """Compact triangle surface from mesh boundary facets.
 
     points_lps (n, 3) mm; facets (f, 3) node indices; node_values (b,) values at the nodes
-    ``value_nodes`` (b,) (e.g. surface distance at boundary nodes). Returns (surface points (p, 3),
+    ``value_nodes`` (b,) (e.g. surface distance at boundary nodes). Returns (surface points (p, 3)
+    LPS mm, as given: convert with ``points_lps_to_ras`` for Slicer,
     triangles (f, 3) re-indexed into them, per-point values (p,), NaN where none was given)."""
     facets = np.asarray(facets, dtype=np.int64)
     used, triangles = np.unique(facets.ravel(), return_inverse=True)

@@ -65,7 +65,8 @@ def to_polydata(points: np.ndarray, triangles: np.ndarray,
 
 
 def from_polydata(polydata: vtk.vtkPolyData) -> tuple[np.ndarray, np.ndarray]:
-    """``vtkPolyData`` -> (points (p, 3) float64, triangles (t, 3) int64).
+    """``vtkPolyData`` -> (points (p, 3) float64 in the polydata's frame, LPS mm for the library's
+    surfaces, triangles (t, 3) int64).
 
     Polygons that are not triangles are triangulated first; vertices, lines and strips dropped
     (strips are triangulated).
