@@ -9,9 +9,10 @@ array u (n, 3) flattens row-major into the dof vector (3n,) and the stiffness ma
 The stiffness matrix is assembled with scikit-fem (``ElementVector(ElementTetP1())``, one-point
 quadrature, which is exact for the piecewise-constant P1 strains). Linear solves go through
 ``LinearSolver``: Dirichlet conditions by condensation, then either a sparse factor (MKL PARDISO's
-Cholesky where pypardiso is installed, else SuperLU's LU) that is reused for every load case or conjugate gradients preconditioned by smoothed-aggregation AMG with
-the rigid-body modes as near-null space (DESIGN.md §5, §7). Because the model is linear in the
-loads, build the solver once and solve one load pattern per column.
+Cholesky where pypardiso is installed, else SuperLU's LU) that is reused for every load case or
+conjugate gradients preconditioned by smoothed-aggregation AMG with the rigid-body modes as
+near-null space (DESIGN.md §5, §7). Because the model is linear in the loads, build the solver
+once and solve one load pattern per column.
 """
 
 from __future__ import annotations
