@@ -119,7 +119,14 @@ class LoadPattern:
 
 @dataclass
 class FitResult:
-    """Fitted displacement (n, 3) LPS mm and the record of how it was found."""
+    """Fitted displacement (n, 3) LPS mm and the record of how it was found.
+
+    rms_residual_mm is the fit's own surface measure at the returned state, and history that
+    measure per iteration. The load fits (``fit_magnitudes``: the coarse fit and the pressure
+    field) measure the symmetric point-to-plane mismatch, both directions area-weighted; the
+    displacement, springs, hyperelastic and image steps measure the forward direction only
+    (``surface_plane_rms``), from their starting state on. So the two are comparable within a
+    step, not across; ``distance.surface_error`` is the common yardstick."""
 
     displacement: np.ndarray
     magnitudes: dict[str, float]
@@ -472,7 +479,7 @@ def fine_displacement(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: Sur
     node_lung = node_components(mesh.n_nodes, mesh.tets)[1]
     tree = target.tree
     u = coarse.displacement.copy()
-    history = [coarse.rms_residual_mm]
+    history = [surface_plane_rms(u, surf, target, tree)]
     for _ in range(iterations):
         x = surf.reference + u[surf.nodes]
         goal, _ = _closest_on_planes(x, target, tree)
@@ -607,7 +614,7 @@ def fine_springs(matrix, mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceN
     fixed_dofs = mechanics.node_dofs(regions.fixed_nodes)
     u = coarse.displacement.copy()
     hilum = coarse.displacement.ravel()  # the fixed dofs keep the coarse values: 0 unless shifted
-    history = [coarse.rms_residual_mm]
+    history = [surface_plane_rms(u, surf, target, tree)]
     stiffness = stiffness_kpa_per_mm
     for _ in range(iterations):
         trial_stiffness = stiffness
@@ -699,7 +706,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
     load = np.asarray(coarse_load, dtype=float).ravel()
     edges = regions.facets[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
     spacing = float(np.median(np.linalg.norm(mesh.points[edges[:, 0]] - mesh.points[edges[:, 1]], axis=1)))
-    history = [coarse.rms_residual_mm]
+    history = [surface_plane_rms(u, surf, target, tree)]
     steps: list[float] = []
     energies: list[float] = []
     solver = None

@@ -329,7 +329,7 @@ def fine_image(
     jumps = smoothness * mechanics.gradient_jump_matrix(mesh) if smoothness > 0 else sp.csr_matrix((3 * n, 3 * n))
     u_c = coarse.displacement.ravel()
     u = coarse.displacement.copy()
-    history = [coarse.rms_residual_mm]
+    history = [surface_plane_rms(u, surf, target, tree)]  # per level; the intensity RMS is in info
     image_rms: list[float] = []
     total = sum(counts)
     step = 0
@@ -417,7 +417,7 @@ def fine_image(
                 shift *= 0.5
             if progress is not None:
                 progress(step / total, f"image level {sigma:g} mm: intensity rms {image_rms[-1]:.1f} HU")
-        history.append(image_rms[-1])
+        history.append(surface_plane_rms(u, surf, target, tree))
     info = {"levels_mm": list(levels_mm), "iterations_per_level": list(counts), "alpha": alpha,
             "beta": beta, "image_rms_HU": image_rms, "coarse_grid_mm": grid_mm, "level_unknowns": level_unknowns,
             "n_voxels": int(flat.size), "n_lung_voxels": n_lung_voxels, "ee_ct_crop_size": list(ee_geometry.size),

@@ -617,7 +617,11 @@ def test_springs_softened_by_a_fold_report_the_stiffness_behind_their_result(fit
     _folds_first(monkeypatch, -1)
     stuck = fitting.fine_springs(*args, stiffness_kpa_per_mm=1 / 3, iterations=2)
     np.testing.assert_array_equal(stuck.displacement, coarse.displacement)
-    assert stuck.info["spring_kPa_per_mm"] == pytest.approx(1 / 3) and stuck.history == [coarse.rms_residual_mm]
+    assert stuck.info["spring_kPa_per_mm"] == pytest.approx(1 / 3) and len(stuck.history) == 1
+    # one measure throughout: the forward plane RMS, from the start state on
+    assert stuck.history[0] == softened.history[0] == fitting.surface_plane_rms(coarse.displacement, surf, target,
+                                                                                target.tree)
+    assert softened.rms_residual_mm == fitting.surface_plane_rms(softened.displacement, surf, target, target.tree)
 
 
 def test_pressure_field_reports_the_regularisation_it_used_and_warns_of_folds_it_kept(fitted_case, monkeypatch,
