@@ -199,6 +199,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- parser
 
+#: ``lungfereg run --help``'s closing advice (the README's *Choosing a fit*, measured there).
+RUN_EPILOG = """choosing a fit:
+  both CTs given (--ct EE_CT --ct-ei EI_CT): the image step reads the tissue's motion from them
+  masks only, a first look: the defaults (about 30 s for a human lung)
+  masks only, the closest surface (needs pip install gmsh; minutes):
+    --mesher gmsh --surface-mesh-size 2.3 --fine hyperelastic --hyperelastic-far-power 4
+  airways not at the same place in both scans (pre-aligned per phase, a patient who moved):
+    add --hilum translate, or --hilum deform with --fine hyperelastic
+  From masks alone the surface is matched; how the tissue slides along it is the model's estimate."""
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from .meshing import MESHERS
     from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS
@@ -289,7 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     p.set_defaults(func=cmd_phantom)
 
-    p = sub.add_parser("run", help="fit the FE model to one EE/EI pair")
+    p = sub.add_parser("run", help="fit the FE model to one EE/EI pair", epilog=RUN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ee", type=Path, required=True, help="end-expiration lung mask (NIfTI/NRRD/MHA)")
     p.add_argument("--ei", type=Path, required=True, help="end-inspiration lung mask (any grid)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written atomically)")

@@ -86,6 +86,14 @@ def test_every_run_option_has_help_with_units():
     assert "mm" in options["mesh_size"].help and "kPa" in options["E"].help and "0.5" in options["nu"].help
     assert options["nu"].default == 0.3 and options["fine"].default == "auto"
     assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate", "deform")
+    # the closing advice of run --help names only real options and values, and parses as a run
+    recipe = re.search(r"(--mesher gmsh .*)\n", run.epilog).group(1).split()
+    parsed = run.parse_args(["--ee", "a.nii", "--ei", "b.nii", "--out", "o", *recipe, "--hilum", "deform"])
+    assert (parsed.mesher, parsed.fine, parsed.hyperelastic_far_power) == ("gmsh", "hyperelastic", 4.0)
+    flags = set(re.findall(r"--[a-z][a-z-]+", run.epilog))
+    assert flags and flags <= {s for a in run._actions for s in a.option_strings}, flags
+    for value in re.findall(r"--hilum (\w+)", run.epilog):
+        assert value in options["hilum"].choices
 
 
 def test_hilum_field_spacing_and_material_options_reach_the_registration_options():
