@@ -126,7 +126,7 @@ class FitResult:
     field) measure the symmetric point-to-plane mismatch, both directions area-weighted; the
     displacement, springs, hyperelastic and image steps measure the forward direction only
     (``surface_plane_rms``), from their starting state on. So the two are comparable within a
-    step, not across; ``distance.surface_error`` is the common yardstick."""
+    step, not across; ``distance.surface_errors`` is the common yardstick."""
 
     displacement: np.ndarray
     magnitudes: dict[str, float]

@@ -1,12 +1,12 @@
 """Fill-reducing orderings for the sparse direct solver: geometric nested dissection.
 
-SuperLU (the direct solver where MKL PARDISO is not installed) orders columns with COLAMD, a minimum-degree heuristic on
-the structure of A'A; for 3D finite-element matrices nested dissection gives less fill and larger
-dense supernodes. A subdomain made of disconnected pieces (the two lungs) is split between them
-with no separator; otherwise it is split at the median of the node coordinates along its principal
-axis, and the nodes of one half that touch the other half form the separator, which is numbered
-after both halves, so no fill crosses it. All subdomains of one level are split at once with numpy
-(about log2(n / min_size) levels, no loop over nodes).
+SuperLU (the direct solver where MKL PARDISO is not installed) orders columns with COLAMD, a
+minimum-degree heuristic on the structure of A'A; for 3D finite-element matrices nested dissection
+gives less fill and larger dense supernodes. A subdomain made of disconnected pieces (the two lungs)
+is split between them with no separator; otherwise it is split at the median of the node coordinates
+along its principal axis, and the nodes of one half that touch the other half form the separator,
+which is numbered after both halves, so no fill crosses it. All subdomains of one level are split at
+once with numpy (about log2(n / min_size) levels, no loop over nodes).
 
 ``nested_dissection_order`` orders the nodes, ``dof_order`` expands that to the free dofs
 (interleaved x, y, z per node) and ``factor_with_order`` factors A_ff with SuperLU in that order

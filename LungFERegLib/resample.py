@@ -1,13 +1,13 @@
 """Mesh fields onto an image grid, and image fields at world points.
 
-``locate_inside`` (and ``locate_voxels``, its result as dense (k, j, i) arrays) probes the tet
-mesh with VTK in the grid's *continuous index frame*: the mesh
-nodes are mapped to (i, j, k) with ``ImageGeometry.lps_to_index`` and the probe input is an
-axis-aligned ``vtkImageData`` with unit spacing covering the mesh's bounding box. The map from
-LPS to index coordinates is affine, so containment and barycentric coordinates are the same in
-both frames, and any direction matrix and spacing is handled exactly. VTK only finds the
-containing tet (a probed cell-data array holds the tet index); the barycentric coordinates are
-then computed in numpy from that tet, so an affine field is reproduced to round-off.
+``locate_inside`` (and ``locate_voxels``, its result as dense (k, j, i) arrays) probes the tet mesh
+with VTK in the grid's *continuous index frame*: the mesh nodes are mapped to (i, j, k) with
+``ImageGeometry.lps_to_index`` and the probe input is an axis-aligned ``vtkImageData`` with unit
+spacing covering the mesh's bounding box. The map from LPS to index coordinates is affine, so
+containment and barycentric coordinates are the same in both frames, and any direction matrix and
+spacing is handled exactly. VTK only finds the containing tet (a probed cell-data array holds the
+tet index); the barycentric coordinates are then computed in numpy from that tet, so an affine field
+is reproduced to round-off.
 """
 
 from __future__ import annotations
