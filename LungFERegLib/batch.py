@@ -39,8 +39,8 @@ STATUS_OK, STATUS_INPUT_ERROR, STATUS_ERROR = "ok", "input_error", "error"
 #: CTs that the fit would take, a calibration check across subjects (image_fit).
 SUMMARY_COLUMNS = ("subject", "status", "error", "nodes", "tets", "inverted_elements", "hausdorff_mm",
                    "hausdorff_percent", "hd95_mm", "mean_mm", "strain_xx_mean", "strain_yy_mean",
-                   "strain_zz_mean", "J_mean", "volume_ratio", "fine", "ei_offset_suggested_HU", "time_s",
-                   "output")
+                   "strain_zz_mean", "J_mean", "volume_ratio", "ee_inside_ei_fraction", "fine",
+                   "ei_offset_suggested_HU", "time_s", "output")
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,8 @@ def summary_row(case: BatchCase, out: Path, summary: dict | None, status: str, e
                    hd95_mm=err["hd95_mm"], mean_mm=err["mean_mm"],
                    strain_xx_mean=strain["xx"]["mean"], strain_yy_mean=strain["yy"]["mean"],
                    strain_zz_mean=strain["zz"]["mean"], J_mean=strain["J"]["mean"],
-                   volume_ratio=summary["masks"]["volume_ratio"], fine=summary["options"]["fine"],
+                   volume_ratio=summary["masks"]["volume_ratio"],
+                   ee_inside_ei_fraction=summary["masks"].get("ee_inside_ei_fraction"), fine=summary["options"]["fine"],
                    ei_offset_suggested_HU=summary["loads"]["fine_info"].get("ei_offset_suggested_HU"))
     return row
 

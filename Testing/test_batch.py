@@ -133,6 +133,7 @@ def test_batch_isolates_a_failing_case_and_writes_the_summary(cases, tmp_path):
         # the EI lung is the EE lung scaled: the fitted mean J follows the known volume ratio
         ratio = cases["ratios"][name]
         assert float(row["volume_ratio"]) == pytest.approx(ratio, rel=0.03)
+        assert float(row["ee_inside_ei_fraction"]) == summary["masks"]["ee_inside_ei_fraction"] > 0.9
         assert float(row["J_mean"]) == pytest.approx(ratio, rel=0.06)
         assert float(row["strain_zz_mean"]) > 0 and float(row["time_s"]) > 0
         assert row["fine"] == "none" and row["ei_offset_suggested_HU"] == ""  # no image step, no offset
