@@ -1,6 +1,6 @@
 """LungFEReg: regional lung deformation from two static CT scans by finite-element fitting.
 
-The library works in LPS world millimetres at every boundary (DESIGN.md §4). numpy arrays of
+The library works in LPS world millimetres at every boundary (README *Conventions*). numpy arrays of
 image voxels are in SimpleITK order (k, j, i); point arrays are (n, 3) with columns (x, y, z).
 It never imports slicer, qt or ctk.
 """

@@ -11,7 +11,7 @@ quadrature, which is exact for the piecewise-constant P1 strains). Linear solves
 ``LinearSolver``: Dirichlet conditions by condensation, then either a sparse factor (MKL PARDISO's
 Cholesky where pypardiso is installed, else SuperLU's LU) that is reused for every load case or
 conjugate gradients preconditioned by smoothed-aggregation AMG with the rigid-body modes as
-near-null space (DESIGN.md §5, §7). Because the model is linear in the loads, build the solver
+near-null space. Because the model is linear in the loads, build the solver
 once and solve one load pattern per column.
 """
 

@@ -1,4 +1,4 @@
-"""Synthetic EE/EI lung phantom with analytic, mesh-independent truth (DESIGN.md §6).
+"""Synthetic EE/EI lung phantom with analytic, mesh-independent truth (README *The synthetic phantom*).
 
 Everything is defined in LPS world millimetres (+x patient left, +y posterior, +z superior),
 independently of the image grid, so the same physical lungs appear on an LPS, RAS or oblique grid.

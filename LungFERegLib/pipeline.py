@@ -425,7 +425,7 @@ class _OneOpenBLASThread:
     """OpenBLAS (numpy's and scipy's BLAS) on one thread while any ``register`` call runs, and
     the setting from before the first call given back when the last one ends. Our dense algebra
     is batched 3x3 work that gains nothing from threads, while idle OpenBLAS threads spin and
-    take cores from MKL PARDISO's factorisations and the writer threads (DESIGN: Jacobi-CG on
+    take cores from MKL PARDISO's factorisations and the writer threads (measured: Jacobi-CG on
     100 k tets 14-20 s with two OpenBLAS threads, 1.1-1.6 s with one). MKL and OpenMP keep theirs.
 
     OpenBLAS has one process-wide pool, and threadpoolctl (>= 3.8) lets only one Python thread

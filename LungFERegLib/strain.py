@@ -1,4 +1,4 @@
-"""Strain measures from displacement gradients (DESIGN.md §4, the paper's eq. 1-2).
+"""Strain measures from displacement gradients (frames: README *Conventions*; the paper's eq. 1-2).
 
 All tensors are in world axes (LPS unless stated). A displacement gradient array ``grad_u`` has
 shape (..., 3, 3) with ``grad_u[..., a, b] = d u_a / d X_b``.

@@ -1,11 +1,11 @@
 """NiftyReg versus LungFEReg on the synthetic phantom, both against the known truth.
 
-What it does (DESIGN.md §6-7, issue 5):
+What it does (the design notes, ../shared/DESIGN.md §6-7; issue 5):
 1. finds NiftyReg (reg_f3d, reg_transform), or builds it into its own virtualenv
    (``CMAKE_POLICY_VERSION_MINIMUM=3.5 pip install niftyreg==1.5.70rc1``, never into the project's
    environment); skips with a message when that is impossible;
 2. makes the phantom with ``lungfereg phantom``;
-3. runs ``reg_f3d -ref ee_ct -flo ei_ct`` with the tuned options of DESIGN §7
+3. runs ``reg_f3d -ref ee_ct -flo ei_ct`` with the tuned options of ../shared/DESIGN.md §7
    (``-sx 3 -ln 4 -be 0.001 --ssd``) and with NiftyReg's defaults;
 4. reads each control-point grid with LungFEReg's reader (checked against ``reg_transform -disp``),
    computes strain by finite differences, and compares with the truth inside ``ee_mask``:
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-fe", action="store_true", help="do not run lungfereg run")
     parser.add_argument("--skip-defaults", action="store_true", help="do not run reg_f3d with defaults")
     parser.add_argument("--lncc", action="store_true",
-                        help="also run reg_f3d -sx 3 -ln 4 -be 0.001 --lncc 3 (DESIGN §7: ~100 s)")
+                        help="also run reg_f3d -sx 3 -ln 4 -be 0.001 --lncc 3 (../shared/DESIGN.md §7: ~100 s)")
     parser.add_argument("--reuse", action="store_true",
                         help="reuse control-point grids and the FE folder already in --work")
     parser.add_argument("--repeat", type=int, default=0, metavar="N",

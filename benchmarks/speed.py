@@ -236,8 +236,8 @@ def write_report(path: Path, rows: list[dict], niftyreg: dict | None, info: dict
         L.append(f"For reference, benchmarks/results/niftyreg.json: reg_f3d defaults on the 0.6 mm phantom took "
                  f"{info['niftyreg_06mm_s']:.1f} s" + (f", the tuned `-sx 3 -ln 4 -be 0.001 --ssd` "
                  f"{info['niftyreg_tuned_06mm_s']:.1f} s" if info.get("niftyreg_tuned_06mm_s") else "") + ". With "
-                 "default settings (NMI) reg_f3d barely moves on this phantom (DESIGN §7; r(ε_zz) = -0.12 in "
-                 "niftyreg.md), so its default time is the time of an unsuccessful registration.")
+                 "default settings (NMI) reg_f3d barely moves on this phantom (../shared/DESIGN.md §7; "
+                 "r(ε_zz) = -0.12 in niftyreg.md), so its default time is the time of an unsuccessful registration.")
     real = info.get("real")
     if real:
         L += ["", "## A human-sized case: DIR-Lab COPD masks", "",
@@ -326,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             if fine == "pressure-field" and tets > args.max_pressure_field_tets:
                 note = (f"--fine pressure-field skipped at {tets} tets (limit --max-pressure-field-tets "
                         f"{args.max_pressure_field_tets}): its few hundred basis solves with AMG-CG at ~20 s each "
-                        "(DESIGN §7: 21 s per solve at 1 M tets) would take over an hour")
+                        "(../shared/DESIGN.md §7: 21 s per solve at 1 M tets) would take over an hour")
                 info["notes"].append(note)
                 rows.append({"target_tets": tets, "fine": fine, "error": "skipped (see notes)"})
                 log(note)
