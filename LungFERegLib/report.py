@@ -59,7 +59,7 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
 
     for name in ("xx", "yy", "zz", "xy", "xz", "yz"):
         axes[1, 0].hist(result.grid_strain.inside_values(name), bins=60, histtype="step", label=f"ε_{name}")
-    axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8)
+    axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8, loc="upper right")
     axes[1, 1].hist(result.grid_strain.inside_values("J"), bins=60, histtype="stepfilled", color="tab:green")
     axes[1, 1].set_title("Jacobian J")
     axes[1, 2].hist(result.surface_distance_mm, bins=60, histtype="stepfilled", color="tab:red")
@@ -74,7 +74,8 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
         if sel.any():
             axes[1, 3].scatter(centroids[sel, 0], centroids[sel, 2], s=2, label=name)
     axes[1, 3].set_xlabel("x (LPS, + = patient left) mm"); axes[1, 3].set_ylabel("z (superior) mm")
-    axes[1, 3].set_title("boundary regions (EE, frontal projection)"); axes[1, 3].legend(fontsize=8, markerscale=4)
+    axes[1, 3].set_title("boundary regions (EE, frontal projection)")
+    axes[1, 3].legend(fontsize=8, markerscale=4, loc="upper left")  # loc="best" is slow on large meshes, and warns
     axes[1, 3].set_aspect("equal")
 
     loads = result.summary["loads"]["coarse"]
