@@ -759,7 +759,7 @@ def fine_hyperelastic(mesh: TetMesh, regions: BoundaryRegions, surf: SurfaceNode
                 stopped = "energy settled"
                 break
         x = mesh.points + u
-        F_inv, ln_J = np.linalg.inv(F), np.log(mechanics.determinant(F))
+        F_inv, ln_J = mechanics.inverse(F), np.log(mechanics.determinant(F))
         gradient = (mechanics.neo_hookean_forces(mesh, gradients, F, F_inv, ln_J, lam, mu, volumes) - load
                     + planes.gradient(x) + tethers.gradient(x))
         hessian = (mechanics.neo_hookean_tangent(mesh, gradients, F_inv, ln_J, lam, mu, project=True,
@@ -851,7 +851,7 @@ def _released_hilum(mesh: TetMesh, regions: BoundaryRegions, displacement: np.nd
     its deformation gradients, in place of the coarse load there), and the tethers: three axis
     springs per fixed node to its position there (LPS mm), of stiffness tether * vertex area."""
     fixed = regions.fixed_nodes
-    forces = mechanics.neo_hookean_forces(mesh, gradients, F, np.linalg.inv(F), np.log(mechanics.determinant(F)),
+    forces = mechanics.neo_hookean_forces(mesh, gradients, F, mechanics.inverse(F), np.log(mechanics.determinant(F)),
                                           lam, mu, volumes)
     dofs = mechanics.node_dofs(fixed)
     load = load.copy()

@@ -1080,6 +1080,10 @@ def test_determinant_and_cofactor_match_numpy_and_survive_singular_matrices():
     # F cof(F)^T = det(F) I for every F, singular ones included
     assert np.allclose(F @ np.swapaxes(cof, 1, 2), det[:, None, None] * np.eye(3), atol=1e-12)
     assert det[0] == pytest.approx(0.0, abs=1e-12) and np.abs(cof[0]).max() > 1.0
+    # the closed-form inverse of the invertible ones: F F^-1 = I and numpy's LU inverse
+    inv = M.inverse(F[regular])
+    assert np.allclose(F[regular] @ inv, np.eye(3), atol=1e-10)
+    assert np.allclose(inv, np.linalg.inv(F[regular]), rtol=1e-10, atol=1e-10)
 
 
 def test_inverted_elements_counts_tets_turned_inside_out():
