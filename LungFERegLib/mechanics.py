@@ -761,7 +761,7 @@ def determinant(F: np.ndarray) -> np.ndarray:
 
 
 def inverse(F: np.ndarray) -> np.ndarray:
-    """F^-1 (m, 3, 3) of invertible 3x3 matrices F (m, 3, 3), as cof(F)' / det F: 4x faster than
+    """F^-1 (m, 3, 3) of invertible 3x3 matrices F (m, 3, 3), as cof(F)' / det F: 2.5-3x faster than
     ``np.linalg.inv``'s batched LU on many small matrices, as accurate for the well-conditioned
     deformation gradients of a mesh whose tets are not inverted."""
     return np.swapaxes(cofactor(F), 1, 2) / determinant(F)[:, None, None]
