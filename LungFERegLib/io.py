@@ -131,10 +131,26 @@ def read_label_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry
     return array, geometry
 
 
+def current_umask() -> int:
+    """The process's file-mode creation mask (e.g. 0o022), for giving the files made by
+    ``tempfile`` (created 0600, folders 0700, whatever the umask) the modes a plain ``open`` or
+    ``mkdir`` would have. Read from /proc on Linux; elsewhere set and at once restored."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_file(path: str | os.PathLike) -> Iterator[str]:
     """Yield a temporary file name beside ``path`` (same suffix, so writers pick the format) and
-    move it onto ``path`` only when the block succeeds; on failure nothing is left behind."""
+    move it onto ``path`` only when the block succeeds; on failure nothing is left behind. The
+    file gets the mode the user's umask gives a new file (0644 under the usual 022)."""
     path = Path(path)
     if not path.parent.is_dir():
         raise InputError(f"{path}: output folder does not exist; create it first")
@@ -142,6 +158,7 @@ def atomic_file(path: str | os.PathLike) -> Iterator[str]:
     fd, tmp = tempfile.mkstemp(suffix=suffix, dir=path.parent, prefix=".tmp_")
     os.close(fd)
     try:
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would hide results from colleagues
         yield tmp
         os.replace(tmp, path)
     finally:
@@ -170,6 +187,7 @@ def prepare_output_folder(out_dir: str | os.PathLike, overwrite: bool, inputs: l
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_abandoned_folders(out_dir)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+    os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp's 0700 would survive the final rename
     (tmp / OWNER_FILE).write_text(f"{socket.gethostname()} {os.getpid()} {process_identity(os.getpid()) or '-'}\n")
     return tmp
 

@@ -163,6 +163,18 @@ def test_shared_checker_accepts_the_run_folder(run_dir, phantom_dir):
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+def test_run_folder_and_files_follow_the_umask(run_dir):
+    """A shared lab server: colleagues read the results when the umask lets them. tempfile makes
+    0600 files and 0700 folders whatever the umask; the run must give every file and folder the
+    mode a plain open/mkdir would."""
+    out = run_dir[0]
+    mask = io.current_umask()
+    modes = {p.relative_to(out): p.stat().st_mode & 0o777 for p in (out, *out.rglob("*"))}
+    wrong = {str(p): oct(m) for p, m in modes.items()
+             if m != (0o777 if (out / p).is_dir() else 0o666) & ~mask}
+    assert len(modes) > 20 and not wrong, f"umask {oct(mask)}: {wrong}"
+
+
 def test_every_contract_file_exists(run_dir, summary):
     out = run_dir[0]
     for name in CONTRACT_FILES:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import SimpleITK as sitk
 
 from LungFERegLib import geometry as geo
 from LungFERegLib import io, strain
+from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.slicer_adapter import strain_to_ras
 
 
@@ -110,3 +113,19 @@ def test_field_gradient_exact_for_affine_map(any_geometry):
     assert np.allclose(measures["E_zz"], (0.5 * (f.T @ f - np.eye(3)))[2, 2])
     e = np.sort(np.linalg.eigvalsh(eps))[::-1]
     assert np.allclose(measures["e1"], e[0]) and np.allclose(measures["e3"], e[2])
+
+
+@pytest.mark.parametrize("umask", [0o002, 0o022, 0o077])
+def test_atomic_outputs_get_the_modes_of_the_umask(tmp_path, umask):
+    """Files through atomic_file and the output folder from prepare/commit_output_folder get
+    0666/0777 less the umask (tempfile alone would give 0600/0700), and current_umask reads it."""
+    previous = os.umask(umask)
+    try:
+        assert io.current_umask() == umask
+        tmp = io.prepare_output_folder(tmp_path / "out", overwrite=False, inputs=[])
+        io.write_image(tmp / "a.nii.gz", np.zeros((2, 3, 4), np.float32), ImageGeometry((4, 3, 2), (1.0, 1.0, 2.0), (0.0, 0.0, 0.0), (1, 0, 0, 0, 1, 0, 0, 0, 1)))
+        out = io.commit_output_folder(tmp, tmp_path / "out")
+    finally:
+        os.umask(previous)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask
+    assert (out / "a.nii.gz").stat().st_mode & 0o777 == 0o666 & ~umask
