@@ -12,7 +12,7 @@ is reproduced to round-off.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Callable
 
 import numpy as np
@@ -200,6 +200,25 @@ class GriddedCellFields(Mapping):
         grid = np.zeros(self.shape + values.shape[1:], dtype=self.dtype)
         grid.reshape((-1,) + values.shape[1:])[self.flat] = values
         return grid
+
+    def plane(self, axis: int, index: int, names: Iterable[str]) -> dict[str, np.ndarray]:
+        """Fields ``names`` on one grid plane, without building their volumes: name -> the plane
+        ``index`` of numpy axis ``axis`` (0 = k, 1 = j, 2 = i) of ``self[name]``, a 2-D array over
+        the two other axes in (k, j, i) order (0 outside the mesh)."""
+        strides = (self.shape[1] * self.shape[2], self.shape[2], 1)
+        on = (self.flat // strides[axis]) % self.shape[axis] == index
+        coordinates = np.unravel_index(self.flat[on], self.shape)
+        rest = [a for a in range(3) if a != axis]
+        plane_shape = (self.shape[rest[0]], self.shape[rest[1]])
+        plane_flat = np.ravel_multi_index((coordinates[rest[0]], coordinates[rest[1]]), plane_shape)
+        tets = self.tet_of_voxel[on]
+        planes = {}
+        for name in names:
+            values = self._fields[name][tets].astype(self.dtype, copy=False)
+            grid = np.zeros(plane_shape + values.shape[1:], dtype=self.dtype)
+            grid.reshape((-1,) + values.shape[1:])[plane_flat] = values
+            planes[name] = grid
+        return planes
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._fields)

@@ -99,6 +99,28 @@ def test_locate_voxels_gives_containing_tet_and_valid_barycentrics():
     np.testing.assert_array_equal(cells["pair"][inside][:, 1], -cells["pair"][inside][:, 0])
 
 
+
+def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume():
+    """``GriddedCellFields.plane`` (the report's slices, no volume built) against the built volume,
+    along each numpy axis, through the middle and at the edges of the grid (planes with and without
+    inside voxels), for a scalar and a 2-component field."""
+    mesh = box_mesh(BOX_LO, BOX_HI, (5, 4, 3))
+    geometry = centred_grid(GRIDS["oblique"], size=(24, 20, 16), spacing=(0.9, 1.1, 1.3))
+    ids = np.arange(mesh.n_tets, dtype=float)
+    _, _, cells = mesh_to_grid(mesh, geometry, cell_fields={"id": ids + 1, "pair": np.stack([ids, -ids], axis=1)},
+                               cell_dtype=np.float32)
+    volumes = {name: cells[name] for name in ("id", "pair")}
+    nonempty = 0
+    for axis in range(3):
+        for index in (0, volumes["id"].shape[axis] // 2, volumes["id"].shape[axis] - 1):
+            planes = cells.plane(axis, index, ["id", "pair"])
+            for name, volume in volumes.items():
+                expected = np.take(volume, index, axis=axis)
+                assert planes[name].dtype == np.float32
+                np.testing.assert_array_equal(planes[name], expected)
+            nonempty += bool(planes["id"].any())
+    assert 3 <= nonempty < 9  # the middle planes cut the box, some edge planes miss it
+
 def test_a_flat_tet_in_the_mesh_does_not_break_the_lookup():
     """A zero-volume tet (four nodes of one face plane) holds no voxel centre; the others are
     located as before."""
