@@ -70,6 +70,7 @@ set(MODULE_LIBRARY_FILES
   regions.py
   registration_fields.py
   report.py
+  report_page.py
   resample.py
   runner.py
   slicer_adapter.py
