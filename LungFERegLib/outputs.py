@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -17,7 +19,7 @@ import numpy as np
 
 from . import mesh_io
 from .geometry import TENSOR_COMPONENTS
-from .io import OWNER_FILE, write_image
+from .io import OWNER_FILE, read_image_plane, write_image
 from .mesh import TetMesh, boundary_facets
 from .pipeline import RegistrationResult
 from .threads import thread_budget
@@ -56,10 +58,12 @@ def _volumes(result: RegistrationResult) -> list[tuple[str, Callable[[], np.ndar
 
 
 def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: dict | None = None,
-                      export_suffixes: tuple[str, ...] = ()) -> None:
+                      export_suffixes: tuple[str, ...] = (), ct: np.ndarray | str | os.PathLike | None = None) -> None:
     """Write every file of the CLI contract into ``folder`` (which must exist); with
     export_suffixes (e.g. ".inp", ".msh") also mesh_ee<suffix> through meshio; with landmarks also
-    landmarks.csv (``landmarks.write_landmarks_csv``).
+    landmarks.csv (``landmarks.write_landmarks_csv``). ct: the EE CT that report.png and
+    report.html draw the maps over, an array (k, j, i) on the reference grid or the path of its
+    file (only the report's three planes are read from it); None: over the lung mask.
 
     The meshes and the volumes are written by ``VOLUME_WRITERS`` threads while this one draws the
     report: SimpleITK and VTK release the GIL while they compress, which is most of the output
@@ -78,7 +82,8 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
         pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
         pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
         try:
-            report.write_report(result, folder / "report.png", extras=figure_extras)
+            background = partial(read_image_plane, ct) if isinstance(ct, (str, os.PathLike)) else ct
+            report.write_report(result, folder / "report.png", extras=figure_extras, ct=background)
         except BaseException:
             for job in pending:
                 job.cancel()  # the writers not yet started; leaving the pool waits for the others

@@ -137,7 +137,7 @@ def run_case(inputs: CaseInputs, out: Path, options, overwrite: bool = False, pr
         result.summary["inputs"] = {name: str(path) if path else None for name, path in inputs.paths().items()}
         result.summary["provenance"] = record
         outputs.write_run_outputs(result, tmp, figure_extras=figure_extras(result) if figure_extras else None,
-                                  export_suffixes=export_suffixes)
+                                  export_suffixes=export_suffixes, ct=images.get("ee_ct", ct))  # the report's background
         io.commit_output_folder(tmp, out)
         return result
     finally:

@@ -32,7 +32,7 @@ MAIN_GRID = ["--direction", "oblique", "--spacing", "0.6", "0.7", "0.8"]
 OTHER_GRID = ["--direction", "lps", "--spacing", "0.7", "0.7", "0.7"]
 CHECKER = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "check_run_output.py"
 CONTRACT_FILES = (["summary.json", "displacement.nii.gz", "lung_mask.nii.gz", "jacobian.nii.gz",
-                   "mesh_ee.vtu", "mesh_ei_predicted.vtu", "surface_error.vtp", "report.png"]
+                   "mesh_ee.vtu", "mesh_ei_predicted.vtu", "surface_error.vtp", "report.png", "report.html"]
                   + [f"strain_{c}.nii.gz" for c in TENSOR_COMPONENTS])
 
 
@@ -172,6 +172,23 @@ def test_every_contract_file_exists(run_dir, summary):
     # the temporary folder was renamed into place, nothing else is left next to it
     assert [p.name for p in out.parent.iterdir()] == ["R"]
 
+
+
+def test_the_report_page_beside_the_picture_needs_no_other_file(run_dir, summary):
+    """report.html of a ``lungfereg run``: its one picture is report.png inlined, it refers to
+    no file and no address, and it shows the run's numbers."""
+    import base64
+
+    out = run_dir[0]
+    text = (out / "report.html").read_text(encoding="utf-8")
+    urls = re.findall(r"""(?:src|href|srcset|data|action)\s*=\s*["']?([^"' >]+)""", text, flags=re.I)
+    assert len(urls) == 1 and urls[0].startswith("data:image/png;base64,")
+    assert base64.b64decode(urls[0].split(",", 1)[1], validate=True) == (out / "report.png").read_bytes()
+    assert "<script" not in text.lower() and "<link" not in text.lower()
+    cells = dict(re.findall(r"<tr><td>([^<]*)</td><td class=n>([^<]*)</td>", text))
+    assert float(cells["Hausdorff (mm)"]) == pytest.approx(summary["surface_error"]["hausdorff_mm"], rel=1e-3)
+    assert float(cells["total"]) == pytest.approx(summary["timings_s"]["total"], rel=1e-2)
+    assert "report.html" in summary["files"]
 
 def test_summary_keys_and_values(summary):
     assert summary["frame"] == "LPS"
