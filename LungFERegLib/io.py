@@ -87,31 +87,30 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
 
 
 
-def read_image_plane(path: str | os.PathLike, axis: int, index: int) -> np.ndarray:
-    """One plane of a scalar image file: plane ``index`` of numpy axis ``axis`` (0 = k, 1 = j,
-    2 = i) of its (k, j, i) array, a 2-D array over the two other axes in (k, j, i) order. Only
-    that region is asked of the reader (SimpleITK's ``SetExtractIndex``), so formats that can
-    stream (NRRD, MetaImage, plain NIfTI) read no more of the file; compressed files are
-    decompressed up to it."""
+def read_image_box(path: str | os.PathLike, start_kji, stop_kji) -> np.ndarray:
+    """A box of a scalar image file: ``array[k0:k1, j0:j1, i0:i1]`` of its (k, j, i) array, with
+    start_kji = (k0, j0, i0) and stop_kji = (k1, j1, i1) (numpy order, stop exclusive, within the
+    grid). Only that region is asked of the reader (SimpleITK's ``SetExtractIndex``), so formats
+    that can stream (NRRD, MetaImage, plain NIfTI) read no more of the file, and the memory is
+    the box's; compressed files are decompressed up to its end."""
     path = Path(path)
     _check_image_path(path)
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:
         reader.ReadImageInformation()
-        size = list(reader.GetSize())
         if reader.GetNumberOfComponents() != 1:  # checked first: a region of a vector NIfTI crashes SimpleITK 2.6
             raise InputError(f"{path}: expected a scalar image, this one has {reader.GetNumberOfComponents()} components")
-        if len(size) != 3 or not 0 <= index < size[2 - axis]:
-            raise InputError(f"{path}: no plane {index} along numpy axis {axis} in a {len(size)}-D image of size {size}")
-        start = [0, 0, 0]
-        start[2 - axis], size[2 - axis] = index, 1  # one slice kept as a 3-D image: no direction to collapse
-        reader.SetExtractIndex(start)
-        reader.SetExtractSize(size)
-        plane = np.take(sitk.GetArrayFromImage(reader.Execute()), 0, axis=axis)
+        shape = tuple(reversed(reader.GetSize()))
+        start, stop = [int(v) for v in start_kji], [int(v) for v in stop_kji]
+        if len(shape) != 3 or not all(0 <= a < b <= n for a, b, n in zip(start, stop, shape)):
+            raise InputError(f"{path}: the box {start}..{stop} (k, j, i) is not inside its grid {list(shape)}")
+        reader.SetExtractIndex(start[::-1])  # SimpleITK order (i, j, k); a size 1 keeps the axis
+        reader.SetExtractSize([b - a for a, b in zip(start, stop)][::-1])
+        return sitk.GetArrayFromImage(reader.Execute())
     except RuntimeError as exc:
         raise InputError(f"{path}: cannot be read as an image ({exc.args[0].splitlines()[0]})") from exc
-    return plane
+
 
 def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.ndarray, ImageGeometry]:
     """Read a label image as a boolean mask (k, j, i) with its LPS geometry: voxels equal to

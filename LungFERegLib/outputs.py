@@ -19,7 +19,7 @@ import numpy as np
 
 from . import mesh_io
 from .geometry import TENSOR_COMPONENTS
-from .io import OWNER_FILE, read_image_plane, write_image
+from .io import OWNER_FILE, read_image_box, write_image
 from .mesh import TetMesh, boundary_facets
 from .pipeline import RegistrationResult
 from .threads import thread_budget
@@ -63,7 +63,7 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     export_suffixes (e.g. ".inp", ".msh") also mesh_ee<suffix> through meshio; with landmarks also
     landmarks.csv (``landmarks.write_landmarks_csv``). ct: the EE CT that report.png and
     report.html draw the maps over, an array (k, j, i) on the reference grid or the path of its
-    file (only the report's three planes are read from it); None: over the lung mask.
+    file (only the box around the lung is read from it); None: over the lung mask.
 
     The meshes and the volumes are written by ``VOLUME_WRITERS`` threads while this one draws the
     report: SimpleITK and VTK release the GIL while they compress, which is most of the output
@@ -82,7 +82,7 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
         pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
         pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
         try:
-            background = partial(read_image_plane, ct) if isinstance(ct, (str, os.PathLike)) else ct
+            background = partial(read_image_box, ct) if isinstance(ct, (str, os.PathLike)) else ct
             report.write_report(result, folder / "report.png", extras=figure_extras, ct=background)
         except BaseException:
             for job in pending:

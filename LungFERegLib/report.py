@@ -42,7 +42,7 @@ import itertools
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from io import BytesIO
 from pathlib import Path
 from typing import Callable, Union
@@ -54,10 +54,10 @@ from .regions import REGION_NAMES
 
 log = logging.getLogger(__name__)
 
-#: The EE CT under the maps: an array (k, j, i) on the output grid, or a function (numpy axis,
-#: index) -> that plane of it, 2-D over the two other axes in (k, j, i) order
-#: (``io.read_image_plane`` of its file), so that only three planes are read.
-CTSource = Union[np.ndarray, Callable[[int, int], np.ndarray]]
+#: The EE CT under the maps: an array (k, j, i) on the output grid, or a function (start, stop)
+#: -> the box ``array[k0:k1, j0:j1, i0:i1]`` of it, start = (k0, j0, i0), stop = (k1, j1, i1)
+#: (``io.read_image_box`` of its file), so that only the box around the lung is read.
+CTSource = Union[np.ndarray, Callable[[tuple, tuple], np.ndarray]]
 
 #: Width (in) and resolution of report.png: 2000 px wide.
 FIGURE_WIDTH_IN = 20.0
@@ -338,25 +338,40 @@ def _scale_bar(ax, size_mm: tuple[float, float], mm_per_inch: float) -> None:
     ax.text(x1 - length / 2, y0 + thick + 0.2 * pad, f"{length:g} mm", ha="center", va="bottom", fontsize=9)
 
 
+def views_box(views: list[View]) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """(start, stop) (k, j, i) of the box that holds every view's picture: the views' common
+    crop along each axis (``make_views`` crops all of them to one box)."""
+    start, stop = [0, 0, 0], [0, 0, 0]
+    for view in views:
+        for axis, (first, end) in ((view.col_axis, view.col_range), (view.row_axis, view.row_range)):
+            start[axis], stop[axis] = first, end
+    return tuple(start), tuple(stop)
+
+
 def ct_planes(ct: CTSource | None, views: list[View], shape: tuple[int, int, int]) -> list[np.ndarray] | None:
-    """The CT's plane of each view, as drawn (``oriented``); None without a CT, or (warned)
-    when it does not lie on the output grid of array shape ``shape`` (k, j, i)."""
+    """The CT's plane of each view, as drawn (``oriented``), from one box around the lung
+    (``views_box``); None without a CT, or (warned) when it does not lie on the output grid of
+    array shape ``shape`` (k, j, i)."""
     if ct is None:
         return None
-    take = ct if callable(ct) else (lambda axis, index: np.take(ct, index, axis=axis))
     if not callable(ct) and tuple(np.shape(ct)) != tuple(shape):
         log.warning("report: the CT's array %s is not on the output grid %s; the maps are drawn over the lung mask",
                     np.shape(ct), tuple(shape))
         return None
+    start, stop = views_box(views)
+    box = ct(start, stop) if callable(ct) else ct[tuple(slice(a, b) for a, b in zip(start, stop))]
+    expected = tuple(b - a for a, b in zip(start, stop))
+    if np.shape(box) != expected:
+        log.warning("report: the CT gave a box of %s voxels for %s (k, j, i) of the output grid; the maps are drawn "
+                    "over the lung mask", np.shape(box), expected)
+        return None
     planes = []
-    for view in views:
-        plane = take(view.normal_axis, view.index)
-        expected = tuple(n for a, n in enumerate(shape) if a != view.normal_axis)
-        if np.shape(plane) != expected:
-            log.warning("report: the CT's %s plane is %s, not %s as on the output grid; the maps are drawn over "
-                        "the lung mask", view.name, np.shape(plane), expected)
-            return None
-        planes.append(oriented(np.asarray(plane), view))
+    for view in views:  # the view's index and ranges moved into the box
+        normal, col, row = view.normal_axis, view.col_axis, view.row_axis
+        moved = replace(view, index=view.index - start[normal],
+                        col_range=(view.col_range[0] - start[col], view.col_range[1] - start[col]),
+                        row_range=(view.row_range[0] - start[row], view.row_range[1] - start[row]))
+        planes.append(view_plane(np.asarray(box), moved))
     return planes
 
 

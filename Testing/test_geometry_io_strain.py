@@ -65,22 +65,24 @@ def test_image_round_trip_keeps_geometry(tmp_path, any_geometry):
 
 
 @pytest.mark.parametrize("suffix", [".nii.gz", ".nrrd"])
-def test_read_image_plane_equals_that_plane_of_the_whole_image(tmp_path, any_geometry, suffix):
-    """The report reads three planes of the CT from its file: each must be the plane of the
-    (k, j, i) array that a full read gives, along every axis, on any grid orientation."""
+def test_read_image_box_equals_that_box_of_the_whole_image(tmp_path, any_geometry, suffix):
+    """The report reads the CT around the lung from its file: the box must be the slice of the
+    (k, j, i) array that a full read gives, on any grid orientation, one voxel thick or whole."""
     rng = np.random.default_rng(3)
     values = rng.integers(-1000, 1000, size=any_geometry.array_shape).astype(np.int16)
     path = io.write_image(tmp_path / f"ct{suffix}", values, any_geometry)
-    for axis in range(3):
-        for index in (0, values.shape[axis] // 2, values.shape[axis] - 1):
-            plane = io.read_image_plane(path, axis, index)
-            assert plane.dtype == np.int16
-            np.testing.assert_array_equal(plane, np.take(values, index, axis=axis))
-    with pytest.raises(io.InputError, match="no plane"):
-        io.read_image_plane(path, 0, values.shape[0])
-    vector = io.write_image(tmp_path / f"u{suffix}", np.zeros(values.shape + (3,), np.float32), any_geometry)
+    shape = values.shape
+    for start, stop in (((0, 0, 0), shape), ((2, 3, 1), (shape[0] - 1, shape[1] - 4, shape[2] - 2)),
+                        ((5, 0, 0), (6, shape[1], shape[2])), ((0, 0, 7), (shape[0], shape[1], 8))):
+        box = io.read_image_box(path, start, stop)
+        assert box.dtype == np.int16
+        np.testing.assert_array_equal(box, values[tuple(slice(a, b) for a, b in zip(start, stop))])
+    with pytest.raises(io.InputError, match="not inside its grid"):
+        io.read_image_box(path, (0, 0, 0), (shape[0] + 1, shape[1], shape[2]))
+    vector = io.write_image(tmp_path / f"u{suffix}", np.zeros(shape + (3,), np.float32), any_geometry)
     with pytest.raises(io.InputError, match="scalar"):
-        io.read_image_plane(vector, 1, 0)
+        io.read_image_box(vector, (0, 0, 0), (1, 1, 1))
+
 
 def test_read_mask_by_label_and_errors(tmp_path, any_geometry):
     labels = np.zeros(any_geometry.array_shape, np.uint8)

@@ -12,7 +12,6 @@ import base64
 import dataclasses
 import html.parser
 import logging
-from functools import partial
 from io import BytesIO
 
 import numpy as np
@@ -210,17 +209,30 @@ def test_maps_lie_over_the_ct_plane_of_their_view(run, figure):
         assert ax.collections, "the lung outline"
 
 
-def test_the_ct_read_plane_by_plane_from_its_file_gives_the_same_figure(run, tmp_path, caplog):
+def test_the_ct_read_around_the_lung_from_its_file_gives_the_same_planes(run, tmp_path, caplog):
     result, ct = run
-    path = io.write_image(tmp_path / "ct.nii.gz", ct, result.reference_geometry)
-    views = report.make_views(result.reference_geometry, result.grid_lung_mask)
-    from_file = report.ct_planes(partial(io.read_image_plane, path), views, result.reference_geometry.array_shape)
-    from_array = report.ct_planes(ct, views, result.reference_geometry.array_shape)
-    for a, b in zip(from_file, from_array):
+    geometry = result.reference_geometry
+    path = io.write_image(tmp_path / "ct.nii.gz", ct, geometry)
+    views = report.make_views(geometry, result.grid_lung_mask)
+    start, stop = report.views_box(views)
+    assert all(0 <= a < b <= n for a, b, n in zip(start, stop, geometry.array_shape))
+    assert np.prod(np.subtract(stop, start)) < ct.size  # less than the whole grid is read
+    asked = []
+
+    def reader(start, stop):
+        asked.append((start, stop))
+        return io.read_image_box(path, start, stop)
+
+    from_file = report.ct_planes(reader, views, geometry.array_shape)
+    from_array = report.ct_planes(ct, views, geometry.array_shape)
+    assert len(asked) == 1 and len(from_file) == 3
+    for view, a, b in zip(views, from_file, from_array):
         np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, report.view_plane(ct, view))
     with caplog.at_level(logging.WARNING, logger="LungFERegLib.report"):
-        assert report.ct_planes(ct[:, :-1], views, result.reference_geometry.array_shape) is None
-    assert "not on the output grid" in caplog.text
+        assert report.ct_planes(ct[:, :-1], views, geometry.array_shape) is None
+        assert report.ct_planes(lambda start, stop: ct[:2, :2, :2], views, geometry.array_shape) is None
+    assert "not on the output grid" in caplog.text and "gave a box" in caplog.text
 
 
 def test_without_a_ct_the_maps_lie_over_the_mask_and_are_opaque(run):
