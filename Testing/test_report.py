@@ -94,6 +94,23 @@ def test_views_show_the_world_axes_in_radiological_orientation(name):
         assert np.min(np.abs(normal - view.position_mm)) < 1e-6
 
 
+
+def test_the_same_lungs_on_an_lps_and_a_ras_grid_give_the_same_pictures():
+    """The phantom's lungs on a grid with the LPS axes and on one with the RAS axes (the same
+    voxel centres, i and j reversed): every plane must be drawn pixel for pixel the same, at the
+    same world position."""
+    lps = phantom.make_phantom(seed=0, direction="lps")
+    ras = phantom.make_phantom(seed=0, direction="ras")
+    assert not np.allclose(lps.geometry.direction, ras.geometry.direction)
+    for a, b in zip(report.make_views(lps.geometry, lps.ee_mask), report.make_views(ras.geometry, ras.ee_mask)):
+        assert (a.name, a.size_mm, a.letters) == (b.name, b.size_mm, b.letters)
+        assert a.position_mm == pytest.approx(b.position_mm, abs=1e-9)
+        np.testing.assert_array_equal(report.view_plane(lps.ee_mask, a), report.view_plane(ras.ee_mask, b))
+        # the true strain is analytic in world coordinates (the CT's noise is drawn in array order)
+        zz = report.view_plane(lps.truth_strain["zz"], a)
+        assert np.ptp(zz) > 0.1  # a plane that varies, so a flip would show
+        np.testing.assert_allclose(zz, report.view_plane(ras.truth_strain["zz"], b), atol=1e-9)
+
 @pytest.mark.parametrize("name", list(DIRECTIONS))
 def test_each_world_axis_gets_the_grid_axis_along_it(name):
     direction = DIRECTIONS[name]
