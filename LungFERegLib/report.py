@@ -1,8 +1,9 @@
 """The picture report of one run: ``report.png``, and ``report.html`` beside it (``report_page``).
 
 report.png is drawn with matplotlib's Agg backend (no display needed), ``FIGURE_WIDTH_IN`` wide
-at ``DPI`` (2000 px); its height follows the lung's proportions (about 2000 x 2300 px, 2-3 MB
-with a CT under the maps, on a clinical grid). From the top:
+at ``DPI`` (2000 px, text of 9-20 pt); its height follows the lung's proportions, the maps at
+most ``MAX_MAPS_HEIGHT_IN`` tall (measured: 2000 x 2532 px and 1.4 MB, report.html 1.9 MB, with
+the POPI CT of 512 x 512 x 141 voxels under the maps; 0.9 MB over a mask). From the top:
 
 - maps of J, ε_zz, ε_xx and ε_yy (columns) on three planes through the lung (rows: axial,
   coronal, sagittal), drawn semi-transparently over the EE CT in grey (lung window
