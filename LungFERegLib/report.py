@@ -429,7 +429,7 @@ def _histograms(axes, result) -> None:
     axes[0].set_title("linear strain of the lung voxels\n(0.5–99.5 percentile range; world LPS axes)", fontsize=12)
     axes[0].set_xlabel("strain (dimensionless)")
     axes[0].set_ylabel("share of lung voxels (%)")
-    axes[0].legend(fontsize=10, loc="upper right")
+    axes[0].legend(fontsize=10, loc="best")
 
     J = strain.inside_values("J")
     lo, hi = np.percentile(J[::max(1, J.size // 1_000_000)], [0.5, 99.5]) if J.size else (0.5, 1.5)
@@ -443,7 +443,7 @@ def _histograms(axes, result) -> None:
     axes[1].set_title("Jacobian J = det F of the lung voxels\n(0.5–99.5 percentile range)", fontsize=12)
     axes[1].set_xlabel("J (dimensionless)")
     axes[1].set_ylabel("share of lung voxels (%)")
-    axes[1].legend(fontsize=10, loc="upper right")
+    axes[1].legend(fontsize=10, loc="best")
 
     distance = result.surface_distance_mm
     err = result.summary["surface_error"]
@@ -455,7 +455,7 @@ def _histograms(axes, result) -> None:
                       f"({err['hausdorff_percent']:.2f} % of {err['characteristic_length_mm']:.0f} mm)", fontsize=12)
     axes[2].set_xlabel("distance (mm)")
     axes[2].set_ylabel("share of boundary nodes (%)")
-    axes[2].legend(fontsize=10, loc="upper right")
+    axes[2].legend(fontsize=10, loc="best")
 
 
 def _frontal(ax) -> None:
@@ -494,7 +494,7 @@ def _surface_error_view(fig, ax, result) -> None:
     predicted = points[boundary] + result.displacement[boundary]
     order = np.argsort(result.surface_distance_mm)
     coloured = ax.scatter(predicted[order, 0], predicted[order, 2], c=result.surface_distance_mm[order], s=4,
-                          cmap="magma_r", rasterized=True)
+                          cmap="viridis", rasterized=True)
     fig.colorbar(coloured, ax=ax, shrink=0.85, label="distance to the EI surface (mm)")
     title = "predicted EI surface by distance to the EI surface\n(frontal projection, largest on top)"
     if result.landmarks is not None:  # matched landmarks: EI target (x), predicted (o), joined
@@ -537,21 +537,20 @@ def _numbers(axes, summary: dict) -> None:
     axes[0].text(0, 1, "timings (s)\n" + "\n".join(f"{k:<14} {v:7.2f}" for k, v in timings.items()),
                  va="top", family="monospace", fontsize=11, transform=axes[0].transAxes)
     masks, strain, mesh = summary.get("masks", {}), summary.get("strain", {}), summary.get("mesh", {})
-    lines = []
+    rows = []
     if "ee_volume_mm3" in masks:
-        lines += [f"EE lung volume   {masks['ee_volume_mm3'] / 1e3:9.1f} mL",
-                  f"EI lung volume   {masks['ei_volume_mm3'] / 1e3:9.1f} mL",
-                  f"EI / EE          {masks['volume_ratio']:9.3f}"]
+        rows += [("EE lung", f"{masks['ee_volume_mm3'] / 1e3:.1f} mL"), ("EI lung", f"{masks['ei_volume_mm3'] / 1e3:.1f} mL"),
+                 ("EI / EE", f"{masks['volume_ratio']:.3f}")]
     if "J" in strain:
         J = strain["J"]
-        lines += [f"J mean ± SD      {J['mean']:9.3f} ± {J['std']:.3f}", f"J min … max      {J['min']:9.3f} … {J['max']:.3f}"]
-    lines += [f"mean ε_{c}        {strain[c]['mean']:+9.4f}" for c in ("xx", "yy", "zz") if c in strain]
+        rows += [("J mean ± SD", f"{J['mean']:.3f} ± {J['std']:.3f}"), ("J min … max", f"{J['min']:.3f} … {J['max']:.3f}")]
+    rows += [(f"mean ε_{c}", f"{strain[c]['mean']:+.4f}") for c in ("xx", "yy", "zz") if c in strain]
     if mesh:
-        lines += [f"mesh             {mesh.get('nodes', 0):9d} nodes, {mesh.get('tets', 0)} tets",
-                  f"inverted tets    {mesh.get('inverted_elements', 0):9d}"]
-    lines += [f"fit              {summary.get('options', {}).get('fine', '?'):>9}"]
-    axes[1].text(0, 1, "key numbers\n" + "\n".join(lines), va="top", family="monospace", fontsize=11,
-                 transform=axes[1].transAxes)
+        rows += [("mesh nodes", f"{mesh.get('nodes', 0)}"), ("mesh tets", f"{mesh.get('tets', 0)}"),
+                 ("inverted tets", f"{mesh.get('inverted_elements', 0)}")]
+    rows += [("fit", str(summary.get("options", {}).get("fine", "?")))]
+    axes[1].text(0, 1, "key numbers\n" + "\n".join(f"{label:<14} {value}" for label, value in rows), va="top",
+                 family="monospace", fontsize=11, transform=axes[1].transAxes)
 
 
 def build_figure(result, extras: dict | None = None, ct: CTSource | None = None):
