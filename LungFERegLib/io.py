@@ -86,6 +86,32 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
     return sitk.GetArrayFromImage(image), geometry_of(image)
 
 
+
+def read_image_box(path: str | os.PathLike, start_kji, stop_kji) -> np.ndarray:
+    """A box of a scalar image file: ``array[k0:k1, j0:j1, i0:i1]`` of its (k, j, i) array, with
+    start_kji = (k0, j0, i0) and stop_kji = (k1, j1, i1) (numpy order, stop exclusive, within the
+    grid). Only that region is asked of the reader (SimpleITK's ``SetExtractIndex``), so formats
+    that can stream (NRRD, MetaImage, plain NIfTI) read no more of the file, and the memory is
+    the box's; compressed files are decompressed up to its end."""
+    path = Path(path)
+    _check_image_path(path)
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(str(path))
+    try:
+        reader.ReadImageInformation()
+        if reader.GetNumberOfComponents() != 1:  # checked first: a region of a vector NIfTI crashes SimpleITK 2.6
+            raise InputError(f"{path}: expected a scalar image, this one has {reader.GetNumberOfComponents()} components")
+        shape = tuple(reversed(reader.GetSize()))
+        start, stop = [int(v) for v in start_kji], [int(v) for v in stop_kji]
+        if len(shape) != 3 or not all(0 <= a < b <= n for a, b, n in zip(start, stop, shape)):
+            raise InputError(f"{path}: the box {start}..{stop} (k, j, i) is not inside its grid {list(shape)}")
+        reader.SetExtractIndex(start[::-1])  # SimpleITK order (i, j, k); a size 1 keeps the axis
+        reader.SetExtractSize([b - a for a, b in zip(start, stop)][::-1])
+        return sitk.GetArrayFromImage(reader.Execute())
+    except RuntimeError as exc:
+        raise InputError(f"{path}: cannot be read as an image ({exc.args[0].splitlines()[0]})") from exc
+
+
 def read_mask(path: str | os.PathLike, label: int | None = None) -> tuple[np.ndarray, ImageGeometry]:
     """Read a label image as a boolean mask (k, j, i) with its LPS geometry: voxels equal to
     ``label``, or all non-zero voxels when ``label`` is None. InputError for a vector image, for
