@@ -719,6 +719,37 @@ def test_ei_mask_on_a_different_grid_works(other_grid_run, phantom_dir, summary)
     assert abs(summary["strain"]["J"]["mean"] - other_summary["strain"]["J"]["mean"]) <= 0.02
 
 
+# ----------------------------------------------------------- 3b. the two CTs on different grids
+
+THICK_SLICE_GRID = ["--direction", "ras", "--spacing", "0.6", "0.6", "1.5"]
+
+
+def _displacement_error_mm(out: Path, phantom: Path) -> float:
+    """RMS of the run's displacement against the phantom's truth over the EE lung voxels (mm)."""
+    u, _ = io.read_image(out / "displacement.nii.gz")
+    truth, _ = io.read_image(phantom / "truth_displacement.nii.gz")
+    lung, _ = io.read_mask(phantom / "ee_mask.nii.gz")
+    return float(np.sqrt(np.mean(np.sum((u[lung] - truth[lung]) ** 2, axis=-1))))
+
+
+def test_image_step_with_the_ei_ct_on_another_grid_and_slice_thickness(phantom_dir, tmp_path):
+    """A clinical pair is rarely on one grid: the EI scan here is the same phantom on a RAS grid of
+    1.5 mm slices (the EE scan: oblique, 0.6-0.8 mm). The image step reads each CT on its own grid;
+    its displacement error against the truth stays close to that of the pair on one grid (measured
+    0.222 and 0.242 mm), and the outputs stay on the --ct grid."""
+    other = tmp_path / "thick"
+    assert main(["phantom", str(other), *THICK_SLICE_GRID]) == 0
+    same, apart = tmp_path / "same", tmp_path / "apart"
+    assert main(run_args(phantom_dir, same, "--ct-ei", str(phantom_dir / "ei_ct.nii.gz"))) == 0
+    assert main(run_args(phantom_dir, apart, "--ct-ei", str(other / "ei_ct.nii.gz"), ei=other / "ei_mask.nii.gz")) == 0
+    ee_grid, ei_grid = (io.geometry_of_file(f / "ei_ct.nii.gz") for f in (phantom_dir, other))
+    assert not ee_grid.same_grid(ei_grid) and max(ei_grid.spacing) == pytest.approx(1.5)
+    assert json.loads((apart / "summary.json").read_text())["options"]["fine"] == "image"
+    assert _same_grid(sitk.ReadImage(str(apart / "displacement.nii.gz")), sitk.ReadImage(str(phantom_dir / "ee_ct.nii.gz")))
+    same_error, apart_error = _displacement_error_mm(same, phantom_dir), _displacement_error_mm(apart, phantom_dir)
+    assert same_error < 0.5 and apart_error < 1.5 * same_error + 0.05, (same_error, apart_error)
+
+
 # --------------------------------------------------------------------------- 9. demo
 
 def test_demo_refuses_a_folder_that_is_not_a_demo_folder(tmp_path, capsys):

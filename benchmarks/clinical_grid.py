@@ -24,8 +24,6 @@ import os
 import shlex
 import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import SimpleITK as sitk
@@ -53,18 +51,8 @@ def resampled_mask(source: Path, spacing_mm: float | None, target: Path) -> tupl
 
 
 def timed_run(command: list[str]) -> tuple[float, float]:
-    """(wall s, peak RSS GB) of one subprocess, its own peak (os.wait4 returns that child's
-    resource usage, not the largest of all children so far)."""
-    with tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode != 0:
-            err.seek(0)
-            raise RuntimeError(f"{shlex.join(command)} failed:\n{err.read().decode()[-2000:]}")
-    return wall, usage.ru_maxrss / 2**20
+    """(wall s, peak RSS GB) of one subprocess, its own peak (machine_info.timed_subprocess)."""
+    return machine_info.timed_subprocess(command)
 
 
 def main(argv: list[str] | None = None) -> int:

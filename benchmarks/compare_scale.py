@@ -10,7 +10,7 @@ at a thinner slice spacing), so the lung's voxel count grows with the slice coun
 is the size of a COPDGene CT.
 
 Each `lungfereg compare --fe FE --field cpp.nii.gz --out OUT --volumes V` runs in its own
-subprocess; its peak resident memory comes from os.wait4 (that child's own maximum), its stage
+subprocess; its peak resident memory is its own (GNU time, machine_info.timed_subprocess), its stage
 timings from comparison.json. With ``--baseline COMMIT`` the library of that commit (extracted with
 ``git archive``, read only) is run the same way on the grids of ``--baseline-slices``.
 
@@ -28,8 +28,6 @@ import os
 import shlex
 import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import nibabel as nib
@@ -136,16 +134,8 @@ def make_case(popi: Path, slices: int, folder: Path) -> tuple[Path, Path, int]:
 
 
 def timed_run(command: list[str], env: dict | None = None) -> tuple[float, float]:
-    """(wall s, peak RSS GB) of one subprocess (os.wait4: that child's own maximum)."""
-    with tempfile.TemporaryFile() as err:
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=err, env=env)
-        _, status, usage = os.wait4(proc.pid, 0)
-        wall = time.perf_counter() - t0
-        if os.waitstatus_to_exitcode(status) != 0:
-            err.seek(0)
-            raise RuntimeError(f"{shlex.join(command)} failed:\n{err.read().decode()[-3000:]}")
-    return wall, usage.ru_maxrss / 2**20
+    """(wall s, peak RSS GB) of one subprocess, its own peak (machine_info.timed_subprocess)."""
+    return machine_info.timed_subprocess(command, env=env)
 
 
 def baseline_library(commit: str, work: Path) -> Path:
@@ -231,7 +221,7 @@ def write_report(args, rows: list[dict], commands: list[str]) -> None:
              f"Date: {datetime.datetime.now().isoformat(timespec='seconds')}.",
              *machine_info.report_lines("compare_scale.py"),
              f"- memory: {m['memory_gb']} GB. One subprocess per run; peak = its maximum resident memory "
-             "(os.wait4).", *([f"- note: {args.note}"] if args.note else []), "",
+             "(GNU time via machine_info.timed_subprocess).", *([f"- note: {args.note}"] if args.note else []), "",
              "| grid | M voxels | M lung voxels | code | --volumes | wall s | peak GB | "
              + " | ".join(stages) + " | total | r(ε_zz) | bias(J) |",
              "|" + "---|" * (11 + len(stages))]
