@@ -36,6 +36,7 @@ set(MODULE_LIBRARY_FILES
   fem/ordering.py
   fem/pardiso.py
   fem/solvers.py
+  field_of_view.py
   fit/__init__.py
   fit/coarse.py
   fit/displacement.py
