@@ -168,3 +168,29 @@ def test_which_correspondences_count():
     assert kept.tolist() == [True, False, False, False, False]
     assert fov.backward_kept(np.array([True, True, False]), np.array([0, 1, 0]),
                              np.array([True, False])).tolist() == [True, False, False]
+
+
+# --------------------------------------------------------------------------- the fit's terms
+
+def test_the_fit_terms_leave_the_caps_out():
+    """One small problem: EI vertices on z = 0 (real) and a cap vertex at x = 10 (not matchable);
+    EE node 0 near the real surface, node 1 nearest the cap, node 2 on the EE cap. Only node 0 has
+    a forward row and a spring; the EI vertex nearest node 2 pulls nothing backward."""
+    real = np.array([[x, 0.0, 0.0] for x in range(5)], dtype=float)
+    points = np.vstack([real, [[10.0, 0.0, 0.0]], [[2.0, 0.0, 3.0]]])
+    normals = np.vstack([np.tile([0.0, 0.0, 1.0], (5, 1)), [[1.0, 0.0, 0.0]], [[0.0, 0.0, 1.0]]])
+    target = fit.TargetSurface(points, normals, np.ones(7), np.array([True] * 5 + [False, True]))
+    surf = fit.SurfaceNodes(np.arange(3), np.array([[1.0, 0, 1], [9.5, 0, 0.5], [2.0, 0, 2.5]]), np.ones(3),
+                            np.array([True, True, False]))
+    positions = surf.reference
+    sensitivities = np.ones((3, 3, 1))
+    jacobian, residual, rms = fit.terms.linearised_mismatch(positions, sensitivities, surf, target, target.tree)
+    assert residual[:3].tolist() == [pytest.approx(np.sqrt(0.5 / 2.0)), 0.0, 0.0]  # area share of 2 real nodes
+    assert jacobian[1:3].tolist() == [[0.0], [0.0]]
+    assert rms == pytest.approx(1.0, rel=0.05)  # node 0 and the real vertices nearest it, all 1 mm off
+    planes = fit.spring_planes(positions, surf, target, target.tree, np.ones(3), np.ones(7))
+    assert planes.nodes.tolist() == [0] * 6  # forward from node 0; backward from vertices 0-4 only
+    assert fit.terms.surface_plane_rms(np.zeros((3, 3)), surf, target, target.tree) == pytest.approx(1.0)
+    everything = fit.SurfaceNodes(np.arange(3), positions, np.ones(3))
+    all_target = fit.TargetSurface(points, normals, np.ones(7))
+    assert len(fit.spring_planes(positions, everything, all_target, all_target.tree, np.ones(3)).nodes) == 3

@@ -257,6 +257,6 @@ def least_squares_term_scale(problem: FitProblem) -> float:
     """The factor that turns a data term's energy weights (mN/mm) into the load fits' rows
     (``LinearResiduals.rows``): 1 / (2 k A) with k = E / h the springs' stiffness per area and A the
     free surface's area, so that a term weighted like the surface springs of the other steps
-    counts as much here as there."""
+    counts as much here as there (A: the matchable area, that of the real lung surface)."""
     stiffness = problem.mean_modulus_kpa / problem.mesh_size_mm
-    return 1.0 / (2.0 * stiffness * float(problem.surface.areas.sum()))
+    return 1.0 / (2.0 * stiffness * problem.surface.matchable_area_mm2)

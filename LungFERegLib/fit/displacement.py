@@ -32,16 +32,23 @@ class DisplacementOptions:
     iterations: int = 3
 
 
-def _smooth_on_surface(values: np.ndarray, positions: np.ndarray, radius_mm: float, lung: np.ndarray) -> np.ndarray:
-    """Gaussian-weighted average of per-node values (b, c) over nodes of the same lung within radius_mm."""
+def _smooth_on_surface(values: np.ndarray, positions: np.ndarray, radius_mm: float, lung: np.ndarray,
+                       kept: np.ndarray) -> np.ndarray:
+    """Gaussian-weighted average of per-node values (b, c) over the ``kept`` (b,) bool nodes of the
+    same lung within radius_mm; 0 where no kept node is that near (the mechanics carries them)."""
     weights = surface_smoothing_weights(positions, radius_mm, lung)
-    return (weights @ values) / np.asarray(weights.sum(axis=1))
+    if kept.all():
+        return (weights @ values) / np.asarray(weights.sum(axis=1))
+    total = np.asarray(weights @ kept.astype(float)).reshape(-1, 1)
+    summed = weights @ np.where(kept[:, None], values, 0.0)
+    return np.divide(summed, total, out=np.zeros_like(summed), where=total > 0)
 
 
 def fine_displacement(problem: FitProblem, previous: FitResult,
                       options: DisplacementOptions = DisplacementOptions(), progress: Progress = None) -> FitResult:
     """Prescribe boundary displacements toward the EI surface (closest point-on-plane
-    correspondence, correction smoothed over ``options.smoothing_mm``) and solve the interior with
+    correspondence, correction smoothed over ``options.smoothing_mm`` from the nodes whose
+    correspondence counts, ``field_of_view.forward_kept``) and solve the interior with
     every boundary node held (one factorisation of K, plus the problem's further terms, reused
     across iterations). The fixed nodes keep the previous displacement (0 unless shifted)."""
     mesh, surf, target, regions = problem.mesh, problem.surface, problem.target, problem.regions
@@ -57,8 +64,8 @@ def fine_displacement(problem: FitProblem, previous: FitResult,
     history = [surface_plane_rms(u, surf, target, tree)]
     for update in range(options.iterations):
         x = surf.reference + u[surf.nodes]
-        goal, _ = _closest_on_planes(x, target, tree)
-        correction = _smooth_on_surface(goal - x, surf.reference, smoothing_mm, node_lung[surf.nodes])
+        goal, _, kept = _closest_on_planes(x, surf, target, tree)
+        correction = _smooth_on_surface(goal - x, surf.reference, smoothing_mm, node_lung[surf.nodes], kept)
         prescribed = u.copy()
         prescribed[surf.nodes] += correction
         prescribed[regions.fixed_nodes] = previous.displacement[regions.fixed_nodes]  # 0 unless shifted

@@ -263,7 +263,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     energy = _Energy(mesh, gradients, lam, mu, volumes, load, tethers, problem.terms)
     if options.release_hilum:
         anchored = np.zeros(0, dtype=regions.fixed_nodes.dtype)
-        surf = surface_nodes(mesh, replace(regions, fixed_nodes=anchored))
+        surf = surface_nodes(mesh, replace(regions, fixed_nodes=anchored), problem.ee_view)
         load, tethers = _released_hilum(mesh, regions, u, load, energy.deformation(u), gradients, lam, mu, volumes,
                                         HILUM_TETHER * stiffness)
         energy = replace(energy, load=load, tethers=tethers)

@@ -346,7 +346,7 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
     springs_per_area = problem.mean_modulus_kpa / problem.mesh_size_mm
     regularisers = _Regularisers(problem.stiffness, previous.displacement.ravel(),
                                  options.alpha / (problem.mean_modulus_kpa * volume), jumps, surface_weight,
-                                 problem.terms, surface_weight / (springs_per_area * float(surf.areas.sum())))
+                                 problem.terms, surface_weight / (springs_per_area * surf.matchable_area_mm2))
     gradients = element_gradient_operators(mesh)
     tree = target.tree
     u = previous.displacement.copy()

@@ -19,24 +19,48 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..fem import LinearSolver, assemble_stiffness, make_solver, node_dofs
+from ..field_of_view import UNCUT, FieldOfView
 from ..geometry import ImageGeometry
 from ..mesh import TetMesh, facet_normals, tet_signed_volumes
 from ..regions import BoundaryRegions
 from ..surfaces import vertex_normals
 
 
+def _all_true(values: np.ndarray | None, count: int, name: str) -> np.ndarray:
+    """values as a (count,) bool array, all True for None; ValueError for another length."""
+    if values is None:
+        return np.ones(count, dtype=bool)
+    values = np.asarray(values, dtype=bool)
+    if values.shape != (count,):
+        raise ValueError(f"{name} has shape {values.shape}, expected ({count},)")
+    return values
+
+
 @dataclass(frozen=True)
 class TargetSurface:
     """The EI surface the deformed EE boundary must reach. points (p, 3) LPS mm, unit outward
-    normals (p, 3), vertex areas (p,) mm^2."""
+    normals (p, 3), vertex areas (p,) mm^2. matchable (p,) bool: the vertices of the real lung
+    surface, False on the cap that closes an EI lung cut by its grid (default: all); view: the EI
+    lung's ``FieldOfView`` (EE nodes that move out of it are not pulled). ``field_of_view.forward_kept``
+    and ``backward_kept`` say which correspondences count."""
 
     points: np.ndarray
     normals: np.ndarray
     areas: np.ndarray
+    matchable: np.ndarray | None = None
+    view: FieldOfView = UNCUT
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "matchable", _all_true(self.matchable, len(self.points), "target matchable"))
 
     @property
     def tree(self) -> cKDTree:
         return cKDTree(self.points)
+
+    @property
+    def matchable_area_mm2(self) -> float:
+        """The area of the real (matchable) EI surface, mm^2."""
+        return float(self.areas[self.matchable].sum())
 
 
 def vertex_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -57,34 +81,50 @@ def subdivide(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np
     return np.vstack([points, points[unique].mean(axis=1)]), new_triangles
 
 
-def target_surface(points: np.ndarray, triangles: np.ndarray, max_edge_mm: float | None = None) -> TargetSurface:
+def target_surface(points: np.ndarray, triangles: np.ndarray, max_edge_mm: float | None = None,
+                   view: FieldOfView = UNCUT) -> TargetSurface:
     """The target of the fit from a closed, outward triangle surface (LPS mm). With max_edge_mm the
     triangles are subdivided until no edge is longer, so that the nearest target vertex is close to
-    the true closest surface point."""
+    the true closest surface point. view: the EI lung's ``FieldOfView``; its vertices outside it
+    (the cap where the grid cuts the lung) are not matchable."""
     while max_edge_mm is not None:
         edge = np.linalg.norm(points[triangles] - points[np.roll(triangles, 1, axis=1)], axis=2).max()
         if edge <= max_edge_mm:
             break
         points, triangles = subdivide(points, triangles)
-    return TargetSurface(points, vertex_normals(points, triangles), vertex_areas(points, triangles))
+    return TargetSurface(points, vertex_normals(points, triangles), vertex_areas(points, triangles),
+                         ~view.outside(points), view)
 
 
 @dataclass(frozen=True)
 class SurfaceNodes:
     """Boundary nodes of the EE mesh that take part in the mismatch: node indices (b,), reference
-    positions (b, 3) LPS mm and area weights (b,) mm^2. Fixed nodes are excluded."""
+    positions (b, 3) LPS mm and area weights (b,) mm^2. Fixed nodes are excluded. matchable (b,)
+    bool: the nodes of the real lung surface, False on the cap that closes an EE lung cut by its
+    grid (default: all); the others are never pulled, but still stand between the EI surface and
+    the real nodes (``field_of_view.backward_kept``)."""
 
     nodes: np.ndarray
     reference: np.ndarray
     areas: np.ndarray
+    matchable: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "matchable", _all_true(self.matchable, len(self.nodes), "surface matchable"))
+
+    @property
+    def matchable_area_mm2(self) -> float:
+        """The area of the real (matchable) EE surface around these nodes, mm^2."""
+        return float(self.areas[self.matchable].sum())
 
 
-def surface_nodes(mesh: TetMesh, regions: BoundaryRegions) -> SurfaceNodes:
+def surface_nodes(mesh: TetMesh, regions: BoundaryRegions, view: FieldOfView = UNCUT) -> SurfaceNodes:
     """The boundary nodes that are not fixed, with their reference positions (b, 3) LPS mm and
-    vertex areas (b,) mm^2: the nodes the surface fits move."""
+    vertex areas (b,) mm^2: the nodes the surface fits move. view: the EE lung's
+    ``FieldOfView``; the nodes outside it (the cap where the grid cuts the lung) are not matchable."""
     areas = vertex_areas(mesh.points, regions.facets)
     nodes = np.setdiff1d(np.unique(regions.facets), regions.fixed_nodes)
-    return SurfaceNodes(nodes, mesh.points[nodes], areas[nodes])
+    return SurfaceNodes(nodes, mesh.points[nodes], areas[nodes], ~view.outside(mesh.points[nodes]))
 
 
 @dataclass
@@ -144,7 +184,9 @@ class FitProblem:
     step builds (K + springs, Newton tangents). mesh_size_mm: the target tet edge; lung_height_mm:
     the EE lung's superior-inferior extent. images: the CTs of the image step (None: masks only).
     terms: further data terms (``terms.LinearResiduals``: energy, gradient, Gauss-Newton matrix and
-    least-squares rows in u), which every step that accepts them adds to its own."""
+    least-squares rows in u), which every step that accepts them adds to its own. ee_view: the EE
+    lung's ``FieldOfView`` (``surface.matchable`` comes from it; a step that rebuilds the surface
+    nodes, the hyperelastic one with a released hilum, reads it)."""
 
     mesh: TetMesh
     regions: BoundaryRegions
@@ -159,6 +201,7 @@ class FitProblem:
     solver_method: str = "auto"
     images: ImagePair | None = None
     terms: tuple = ()
+    ee_view: FieldOfView = UNCUT
 
     @cached_property
     def mean_modulus_kpa(self) -> float:
@@ -179,16 +222,19 @@ def build_problem(mesh: TetMesh, regions: BoundaryRegions, target: TargetSurface
                   youngs_modulus_kpa: float | np.ndarray, poisson_ratio: float, mesh_size_mm: float,
                   lung_height_mm: float | None = None, solver_method: str = "auto",
                   factor_method: str | None = None, images: ImagePair | None = None,
-                  terms: tuple = (), progress=None) -> FitProblem:
+                  terms: tuple = (), progress=None, ee_view: FieldOfView = UNCUT) -> FitProblem:
     """Assemble K, factor it with the fixed nodes held and collect a ``FitProblem``.
     factor_method: the method of K's solver (default solver_method); lung_height_mm defaults to
-    the mesh's z extent (LPS +z superior). progress: the assembly's callback."""
+    the mesh's z extent (LPS +z superior). progress: the assembly's callback. ee_view: the EE
+    lung's ``FieldOfView``: its surface nodes outside it are not matched (the target carries the
+    EI lung's, ``target_surface(view=...)``)."""
     stiffness = assemble_stiffness(mesh, youngs_modulus_kpa, poisson_ratio, progress=progress)
     solver = make_solver(stiffness, node_dofs(regions.fixed_nodes), points=mesh.points,
                          method=factor_method or solver_method)
     height = float(np.ptp(mesh.points[:, 2])) if lung_height_mm is None else float(lung_height_mm)
-    return FitProblem(mesh, regions, surface_nodes(mesh, regions), target, stiffness, solver, youngs_modulus_kpa,
-                      float(poisson_ratio), float(mesh_size_mm), height, solver_method, images, tuple(terms))
+    return FitProblem(mesh, regions, surface_nodes(mesh, regions, ee_view), target, stiffness, solver,
+                      youngs_modulus_kpa, float(poisson_ratio), float(mesh_size_mm), height, solver_method, images,
+                      tuple(terms), ee_view)
 
 
 def rest_state(problem: FitProblem) -> FitResult:

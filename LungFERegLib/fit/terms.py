@@ -8,6 +8,11 @@ Gauss-Newton contributions.
     backward (EI -> EE): r_t = n_t . (x_s(t) - y_t),   x_s(t) the deformed EE node nearest y_t
 
   each weighted by the square root of its share of the surface area.
+- Which correspondences count, in every term below: ``field_of_view.forward_kept`` (an EE node on
+  the EE cut, whose nearest EI vertex is on the EI cut, or that has moved out of the EI view pulls
+  nothing) and ``backward_kept`` (an EI vertex on the EI cut, or nearest to an EE node on the EE
+  cut, pulls nothing): the caps that close a lung cut by its grid are not lung surface. Weights are
+  shares of the matchable area. With no cut every correspondence counts.
 - Sliding surface springs (``SpringPlanes``, found by ``spring_planes`` at the current
   correspondences): the quadratic energy of the springs, displacement and hyperelastic steps and
   the surface term of the image step (``surface_spring_system``).
@@ -27,6 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ..field_of_view import backward_kept, forward_kept
 from .problem import SurfaceNodes, TargetSurface
 
 
@@ -46,21 +52,25 @@ def linearised_mismatch(positions: np.ndarray, sensitivities: np.ndarray, surf: 
     The backward terms of all EI vertices whose nearest EE node is s form the quadratic
     x_s' A_s x_s - 2 b_s' x_s + c with A_s = sum w n n', which is written exactly (up to the
     constant) as three rows per node, Lambda^1/2 Q' x_s - Lambda^-1/2 Q' b_s (A_s = Q Lambda Q').
-    Weights are sqrt(area share / 2), so rms_mm^2 is the area-weighted mean squared distance of
-    both directions.
+    Weights are sqrt(area share / 2) of the matchable area, 0 for the correspondences that do not
+    count (``forward_kept``, ``backward_kept``), so rms_mm^2 is the area-weighted mean squared
+    distance of both directions over those that do.
     """
     _, fwd = target_tree.query(positions)
     n_f = target.normals[fwd]
-    w_f = np.sqrt(0.5 * surf.areas / surf.areas.sum())
+    kept_f = forward_kept(positions, surf.matchable, fwd, target.matchable, target.view)
+    w_f = np.sqrt(0.5 * np.where(kept_f, surf.areas, 0.0) / surf.matchable_area_mm2)
     r_f = np.einsum("ij,ij->i", n_f, positions - target.points[fwd]) * w_f
     j_f = np.einsum("ij,ijk->ik", n_f, sensitivities) * w_f[:, None]
 
     _, bwd = cKDTree(positions).query(target.points)
-    w2 = 0.5 * target.areas / target.areas.sum()
+    kept_b = backward_kept(target.matchable, bwd, surf.matchable)
+    w2 = 0.5 * np.where(kept_b, target.areas, 0.0) / target.matchable_area_mm2
     n_b = target.normals
     plane_offset = np.einsum("ij,ij->i", n_b, target.points)
     distances = np.einsum("ij,ij->i", n_b, positions[bwd]) - plane_offset
-    rms = float(np.sqrt(np.sum(r_f**2) + np.sum(w2 * distances**2)))
+    counted = 1.0 if kept_f.all() and kept_b.all() else float(np.sum(w_f**2) + np.sum(w2))
+    rms = float(np.sqrt((np.sum(r_f**2) + np.sum(w2 * distances**2)) / max(counted, 1e-300)))
     b = len(positions)
     a_s = _sum_by_node(bwd, w2[:, None, None] * n_b[:, :, None] * n_b[:, None, :], b)
     b_s = _sum_by_node(bwd, (w2 * plane_offset)[:, None] * n_b, b)
@@ -75,13 +85,16 @@ def linearised_mismatch(positions: np.ndarray, sensitivities: np.ndarray, surf: 
     return np.vstack([j_f, j_b]), np.concatenate([r_f, r_b]), rms
 
 
-def _closest_on_planes(positions: np.ndarray, target: TargetSurface, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
-    """Projection of each position (b, 3) onto the tangent plane of its nearest target vertex;
-    returns (targets (b, 3), normals (b, 3))."""
+def _closest_on_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurface,
+                       tree: cKDTree) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Projection of each position (b, 3) of the nodes of ``surf`` onto the tangent plane of its
+    nearest target vertex; returns (targets (b, 3), normals (b, 3), kept (b,) bool: the nodes whose
+    correspondence counts, ``field_of_view.forward_kept``)."""
     _, idx = tree.query(positions)
     n = target.normals[idx]
     distance = np.einsum("ij,ij->i", n, positions - target.points[idx])
-    return positions - distance[:, None] * n, n
+    kept = forward_kept(positions, surf.matchable, idx, target.matchable, target.view)
+    return positions - distance[:, None] * n, n, kept
 
 
 @dataclass(frozen=True)
@@ -136,23 +149,28 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
     lies more than r from the vertex along the plane, the node is past a rim of the surface (an EI
     fin or recess the predicted surface does not cover, or the reverse), where a plane spring
     pulls it nowhere; there the spring's normal turns toward the line from the node to the vertex,
-    fully at 2r (linearly in between), so that it pulls the node to the vertex. None: planes only."""
+    fully at 2r (linearly in between), so that it pulls the node to the vertex. None: planes only.
+    Only the correspondences that count have springs (``field_of_view.forward_kept``,
+    ``backward_kept``): none from or to the caps of a lung cut by its grid."""
     _, nearest = tree.query(positions)
-    normals, points, nodes, weights = target.normals[nearest], target.points[nearest], surf.nodes, forward_weights
-    pulled_from = positions
+    kept = forward_kept(positions, surf.matchable, nearest, target.matchable, target.view)
+    nearest = nearest[kept]
+    normals, points, nodes = target.normals[nearest], target.points[nearest], surf.nodes[kept]
+    weights = np.asarray(forward_weights, dtype=float)[kept]
+    pulled_from = positions[kept]
     if backward_weights is not None:
         fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
         to_free, pulled = cKDTree(positions).query(target.points)
-        free = np.ones(len(target.points), bool)
+        free = backward_kept(target.matchable, pulled, surf.matchable)
         if len(fixed):
             to_fixed, _ = cKDTree(fixed).query(target.points)
-            free = ~((to_fixed < to_free) & (to_fixed <= fixed_reach_mm))
+            free &= ~((to_fixed < to_free) & (to_fixed <= fixed_reach_mm))
         backward = np.asarray(backward_weights, dtype=float) * np.maximum(1.0, to_free / far_scale_mm) ** far_power
         normals = np.vstack([normals, target.normals[free]])
         points = np.vstack([points, target.points[free]])
         nodes = np.concatenate([nodes, surf.nodes[pulled[free]]])
         weights = np.concatenate([weights, backward[free]])
-        pulled_from = np.vstack([positions, positions[pulled[free]]])
+        pulled_from = np.vstack([pulled_from, positions[pulled[free]]])
     if plane_reach_mm is not None:
         normals = _toward_sight(normals, points - pulled_from, plane_reach_mm)
     return SpringPlanes(nodes, normals, np.einsum("ij,ij->i", normals, points), np.asarray(weights, dtype=float))
@@ -176,9 +194,10 @@ def surface_spring_system(displacement: np.ndarray, surf: SurfaceNodes, target: 
                           n_nodes: int, spring: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
     """Point-to-plane springs at the current displacement (n, 3) LPS mm: the quadratic
     sum_s k_s (n_s . (X_s + u_s - q_s))^2 / 2 = u' S u / 2 - r' u + const, with q_s, n_s the nearest
-    EI tangent plane. spring: (b,) stiffness per surface node (default: area share A_s / A).
+    EI tangent plane. spring: (b,) stiffness per surface node (default: area share A_s / A of the
+    matchable area A); only the correspondences that count have springs (``spring_planes``).
     Returns (S (3n, 3n), r (3n,)) on dofs interleaved per node (x, y, z)."""
-    k = surf.areas / surf.areas.sum() if spring is None else spring
+    k = surf.areas / surf.matchable_area_mm2 if spring is None else spring
     planes = spring_planes(surf.reference + displacement[surf.nodes], surf, target, tree, k)
     reference = np.zeros((n_nodes, 3))
     reference[surf.nodes] = surf.reference
@@ -187,10 +206,13 @@ def surface_spring_system(displacement: np.ndarray, surf: SurfaceNodes, target: 
 
 def surface_plane_rms(displacement: np.ndarray, surf: SurfaceNodes, target: TargetSurface, tree: cKDTree) -> float:
     """Area-weighted RMS distance (mm) from the displaced surface nodes (displacement (n, 3) LPS
-    mm) to the tangent plane of their nearest EI vertex: the forward direction only."""
+    mm) to the tangent plane of their nearest EI vertex: the forward direction only, over the nodes
+    whose correspondence counts (``field_of_view.forward_kept``; NaN when none does)."""
     x = surf.reference + displacement[surf.nodes]
-    return float(np.sqrt(np.average(np.sum((_closest_on_planes(x, target, tree)[0] - x) ** 2, axis=1),
-                                    weights=surf.areas)))
+    goal, _, kept = _closest_on_planes(x, surf, target, tree)
+    if not kept.any():
+        return float("nan")
+    return float(np.sqrt(np.average(np.sum((goal - x)[kept] ** 2, axis=1), weights=surf.areas[kept])))
 
 
 @dataclass(frozen=True)
