@@ -97,6 +97,8 @@ def surface_errors(
     pred_triangles: np.ndarray | None = None,
     *,
     characteristic_length_mm: float,
+    pred_kept: np.ndarray | None = None,
+    true_kept: np.ndarray | None = None,
 ) -> dict:
     """Surface error of a predicted EI surface against the true EI surface (CLI ``surface_error``).
 
@@ -106,6 +108,9 @@ def surface_errors(
     re-indexed to pred_points); with them the true->pred direction is point-to-surface too.
     characteristic_length_mm: normaliser for the percentage (the paper: the EE lung height; the
     pipeline passes ``masks.superior_inferior_extent_mm`` of the EE mask).
+    pred_kept (n,) / true_kept (p,) bool: the points of the real lung surface (default: all), when
+    a grid cuts a lung (``field_of_view.forward_kept``, ``backward_kept``): every statistic below is
+    taken over them, each point's distance still measured to the whole other surface.
 
     Returns a dict:
     - ``hausdorff_mm``: node-set Hausdorff between pred_points and true_points (paper eq. 3);
@@ -118,31 +123,55 @@ def surface_errors(
     - ``node_set_hd95_mm``, ``node_set_mean_mm``: the node-set counterparts of hd95 and mean;
     - ``characteristic_length_mm``: the normaliser used;
     - ``per_node_mm``: (n,) array, point-to-surface distance of each pred node to the true
-      surface (the per-node error map of the paper's Fig. 3); the only non-scalar entry, so
-      popping it leaves a JSON-ready dict.
+      surface (the per-node error map of the paper's Fig. 3, every node); the only non-scalar
+      entry, so popping it leaves a JSON-ready dict;
+    - with ``pred_kept`` or ``true_kept``: ``whole_surface``, the same statistics over every point
+      (the cut parts included), and ``left_out`` {"predicted_nodes", "ei_vertices"}: how many
+      points the statistics above leave out.
+    Raises InputError when the kept points of either surface are none.
     """
     if not characteristic_length_mm > 0:
         raise InputError(f"characteristic_length_mm must be > 0 mm, got {characteristic_length_mm}")
     pred_points = _as_points(pred_points, "pred_points")
     true_points = _as_points(true_points, "true_points")
-    node_set = node_set_hausdorff(pred_points, true_points)
+    split = pred_kept is not None or true_kept is not None
+    pred_kept = np.ones(len(pred_points), bool) if pred_kept is None else np.asarray(pred_kept, dtype=bool)
+    true_kept = np.ones(len(true_points), bool) if true_kept is None else np.asarray(true_kept, dtype=bool)
+    if pred_kept.shape != (len(pred_points),) or true_kept.shape != (len(true_points),):
+        raise InputError(f"pred_kept and true_kept must have one value per point ({len(pred_points)}, "
+                         f"{len(true_points)}), got shapes {pred_kept.shape} and {true_kept.shape}")
+    if not (pred_kept.any() and true_kept.any()):
+        raise InputError("no real lung surface is left to compare: the field of view cuts away all of the "
+                         "predicted or of the EI surface")
+    node_pred, _ = cKDTree(true_points).query(pred_points)  # node-set distances, both ways
+    node_true, _ = cKDTree(pred_points).query(true_points)
     pred_to_true = point_to_surface_distance(pred_points, true_points, true_triangles)
     if pred_triangles is not None:
         true_to_pred = point_to_surface_distance(true_points, pred_points, pred_triangles)
     else:
-        true_to_pred = directed_distances(true_points, pred_points)
-    surface = _summary(pred_to_true, true_to_pred)
-    return {
-        "hausdorff_mm": node_set["hausdorff_mm"],
-        "hausdorff_percent": 100.0 * node_set["hausdorff_mm"] / float(characteristic_length_mm),
-        "hd95_mm": surface["hd95_mm"],
-        "mean_mm": surface["mean_mm"],
-        "surface_hausdorff_mm": surface["hausdorff_mm"],
-        "node_set_hd95_mm": node_set["hd95_mm"],
-        "node_set_mean_mm": node_set["mean_mm"],
-        "characteristic_length_mm": float(characteristic_length_mm),
-        "per_node_mm": pred_to_true,
-    }
+        true_to_pred = node_true
+
+    def statistics(p: np.ndarray, t: np.ndarray) -> dict:
+        node_set = _summary(node_pred[p], node_true[t])
+        surface = _summary(pred_to_true[p], true_to_pred[t])
+        return {
+            "hausdorff_mm": node_set["hausdorff_mm"],
+            "hausdorff_percent": 100.0 * node_set["hausdorff_mm"] / float(characteristic_length_mm),
+            "hd95_mm": surface["hd95_mm"],
+            "mean_mm": surface["mean_mm"],
+            "surface_hausdorff_mm": surface["hausdorff_mm"],
+            "node_set_hd95_mm": node_set["hd95_mm"],
+            "node_set_mean_mm": node_set["mean_mm"],
+            "characteristic_length_mm": float(characteristic_length_mm),
+        }
+
+    errors = statistics(pred_kept, true_kept)
+    if split:
+        errors["whole_surface"] = statistics(slice(None), slice(None))
+        errors["left_out"] = {"predicted_nodes": int(np.count_nonzero(~pred_kept)),
+                              "ei_vertices": int(np.count_nonzero(~true_kept))}
+    errors["per_node_mm"] = pred_to_true
+    return errors
 
 
 def mesh_hausdorff_floor(mask: np.ndarray, geometry: ImageGeometry, size_mm: float, surface_points: np.ndarray,

@@ -7,6 +7,7 @@ from scipy.spatial.distance import cdist
 
 from LungFERegLib.distance import (directed_distances, lung_height_mm, mesh_hausdorff_floor, node_set_hausdorff,
                                    point_to_surface_distance, surface_errors)
+from LungFERegLib.field_of_view import backward_kept
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
 from LungFERegLib.surfaces import from_polydata, mask_surface
@@ -152,3 +153,41 @@ def test_mesh_hausdorff_floor_shrinks_with_the_mesh_and_sees_a_fin_thinner_than_
     assert fine["hausdorff_mm"] < floors["fin", 2.0]["hausdorff_mm"] < fin_floor["hausdorff_mm"] - 3.0
     with pytest.raises(InputError, match="characteristic_length_mm"):
         mesh_hausdorff_floor(sphere, geometry, 4.0, points_of["sphere"], characteristic_length_mm=0.0)
+
+
+def directed_nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Index of the nearest point of b (m, 3) to each point of a (n, 3), by brute force."""
+    return cdist(a, b).argmin(axis=1)
+
+
+def test_surface_errors_over_the_real_surface_and_the_whole():
+    """Predicted points on a sphere of 10 mm, 0.1 mm out, two of them 4 mm out and one true vertex
+    3 mm in, marked as not real (the true vertices nearest those two nodes with them, as
+    ``field_of_view.backward_kept`` does): the statistics over the real points ignore them,
+    ``whole_surface`` does not (the real figure is the node spacing, 0.8 mm, where the two nodes
+    are missing), and ``left_out`` counts them; per_node_mm still has every node."""
+    points, triangles = sphere_surface(10.0, resolution=40)
+    predicted = points * 1.01  # 0.1 mm out everywhere
+    far = [0, 5]
+    predicted[far] *= 1.4 / 1.01
+    true_points = points.copy()
+    true_points[7] *= 0.7
+    pred_kept = np.ones(len(points), bool)
+    pred_kept[far] = False
+    true_real = np.ones(len(points), bool)
+    true_real[7] = False
+    true_kept = backward_kept(true_real, directed_nearest(true_points, predicted), pred_kept)
+    errors = surface_errors(predicted, true_points, triangles, triangles, characteristic_length_mm=20.0,
+                            pred_kept=pred_kept, true_kept=true_kept)
+    assert errors["hausdorff_mm"] < 0.9 and errors["surface_hausdorff_mm"] < 0.9
+    assert errors["hausdorff_percent"] == pytest.approx(5 * errors["hausdorff_mm"])
+    assert errors["whole_surface"]["hausdorff_mm"] == pytest.approx(4.0, abs=0.05)
+    assert errors["whole_surface"]["mean_mm"] > errors["mean_mm"]
+    assert errors["left_out"] == {"predicted_nodes": 2, "ei_vertices": int(np.count_nonzero(~true_kept))}
+    assert np.count_nonzero(~true_kept) == 1  # no true vertex is nearer a spike than its neighbours
+    assert errors["per_node_mm"].shape == (len(points),) and errors["per_node_mm"][far].min() > 3.5
+    plain = surface_errors(predicted, true_points, triangles, triangles, characteristic_length_mm=20.0)
+    assert "whole_surface" not in plain and plain["hausdorff_mm"] == errors["whole_surface"]["hausdorff_mm"]
+    with pytest.raises(InputError, match="no real lung surface"):
+        surface_errors(predicted, true_points, triangles, characteristic_length_mm=20.0,
+                       pred_kept=np.zeros(len(points), bool))
