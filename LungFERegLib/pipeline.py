@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import distance, fem, masks, meshing, regions, resample, surfaces
+from . import field_of_view as fov
 from . import frames as frames_
 from .fem import pardiso
 from .fit import (CoarseOptions, DisplacementOptions, FitProblem, FitResult, HyperelasticOptions, ImageOptions,
@@ -192,6 +193,9 @@ class RegistrationResult:
     grid_lung_mask: (k, j, i) bool. grid_strain also holds ``GRID_STRESS`` (kPa).
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
+    surface_node_real (n_boundary_nodes,) / ei_surface_real (p,) bool: the boundary nodes and EI
+    vertices of the real lung surface, which the headline surface error covers (False on the caps
+    of a lung cut by its grid, ``field_of_view.real_surface``; all True for uncut lungs).
     summary: the JSON-ready summary (CLI contract). timings_s: stage -> seconds.
     element_youngs_modulus_kpa: (m,) Young's modulus of each tet (kPa; uniform unless regional).
     landmarks: the landmark pairs located in the EE mesh (None without landmarks);
@@ -219,6 +223,8 @@ class RegistrationResult:
     landmark_residuals: dict | None = None
     #: the frames between EE and EI that options.frames / frame_volumes_ml asked for (frames.Frame)
     frames: list = field(default_factory=list)
+    surface_node_real: np.ndarray | None = None
+    ei_surface_real: np.ndarray | None = None
 
 
 class _Stages:
@@ -502,6 +508,7 @@ def register(
     stiffness_labels: np.ndarray | None = None,
     stiffness_geometry: ImageGeometry | None = None,
     landmarks: LandmarkPairs | None = None,
+    _match_cut: bool = False,
 ) -> RegistrationResult:
     """Fit the FE model so the deformed EE lung matches the EI lung.
 
@@ -517,6 +524,11 @@ def register(
     those outside are reported and left out.
     progress: called as progress(fraction, message) between and inside stages; it may raise
     ``Cancelled`` to stop the run.
+    A lung mask that touches a face of its grid is cut by the field of view: the run warns, reports
+    it (``summary["field_of_view"]``), leaves the cap that closes the lung there out of every
+    surface term of the fit and reports the surface error over the real surface (and, as
+    ``whole_surface``, over all of it). ``_match_cut`` (private, for tests and benchmarks): True
+    matches the caps as lung surface, as before issue 31; the reports stay the same.
     Raises InputError for bad input (empty masks, unanchored lungs, nu >= 0.5, inverted elements
     after the fit unless ``options.allow_inverted``).
     """
@@ -534,10 +546,15 @@ def register(
     meshed = _mesh_ee_lung(lungs, options, stages.sub)
     mesh = meshed.mesh
     stages.start("surfaces")
-    ei_points, ei_triangles = surfaces.mask_surface(lungs.ei_mask, lungs.ei_geometry,
-                                                    size_mm=min(lungs.ei_geometry.spacing))
+    ei_surface_size = min(lungs.ei_geometry.spacing)
+    ei_points, ei_triangles = surfaces.mask_surface(lungs.ei_mask, lungs.ei_geometry, size_mm=ei_surface_size)
     facets, _ = boundary_facets(mesh.tets)
     boundary_nodes = np.unique(facets)
+    ee_view, ei_view = _fields_of_view(ee_mask, ee_geometry, ei_mask, ei_geometry, lungs, meshed, ei_surface_size)
+    cuts = {"ee": fov.cut_record(ee_view, mesh.points, facets), "ei": fov.cut_record(ei_view, ei_points, ei_triangles)}
+    for name, record in cuts.items():
+        fov.warn_if_cut(name.upper(), record)
+    fit_ee_view, fit_ei_view = (fov.UNCUT, fov.UNCUT) if _match_cut else (ee_view, ei_view)
     stages.start("regions")
     # the region masks' default grid is the EE mask's as given, not the working grid made from it
     boundary = regions.label_boundary(mesh, facets, meshed.size_mm, fixed_mask=fixed_mask,
@@ -550,9 +567,11 @@ def register(
     images = (None if ee_ct is None or ei_ct is None else
               ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
                         lungs.ee_geometry))
-    problem = build_problem(mesh, boundary, target_surface(ei_points, ei_triangles), element_E, options.poisson_ratio,
-                            meshed.size_mm, lung_height_mm=lungs.height_mm, solver_method=options.solver,
-                            factor_method=_fit_solver_method(options.solver, mesh, options.fine), images=images)
+    problem = build_problem(mesh, boundary, target_surface(ei_points, ei_triangles, view=fit_ei_view), element_E,
+                            options.poisson_ratio, meshed.size_mm, lung_height_mm=lungs.height_mm,
+                            solver_method=options.solver,
+                            factor_method=_fit_solver_method(options.solver, mesh, options.fine), images=images,
+                            ee_view=fit_ee_view)
     radius = (LANDMARK_RADIUS_FRACTION * lungs.height_mm if options.landmark_radius_mm is None
               else options.landmark_radius_mm)  # of the tissue each landmark moves, mm
     if placed is not None and placed.used.any():
@@ -574,9 +593,11 @@ def register(
         mesh, u, gradient, element_strain, n_inverted, facets, element_E, options, stages.sub)
     residuals = None if placed is None else landmark_residuals(mesh, placed, u)
     stages.start("surface_error")
-    errors = distance.surface_errors((mesh.points + u)[boundary_nodes], ei_points, ei_triangles,
+    predicted = (mesh.points + u)[boundary_nodes]
+    node_real, ei_real = fov.real_surface(mesh.points[boundary_nodes], predicted, ei_points, ee_view, ei_view)
+    errors = distance.surface_errors(predicted, ei_points, ei_triangles,
                                      pred_triangles=np.searchsorted(boundary_nodes, facets),
-                                     characteristic_length_mm=lungs.height_mm)
+                                     characteristic_length_mm=lungs.height_mm, pred_kept=node_real, true_kept=ei_real)
     node_distance = errors.pop("per_node_mm")
     stages.start("resampling")
     inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry)
@@ -589,6 +610,7 @@ def register(
     if placed is not None:
         summary["landmarks"] = {**landmark_summary(placed, residuals, options.landmark_weight), "radius_mm": radius}
     summary["frames"] = frames_.frame_table(frames, mesh)
+    summary["field_of_view"] = _field_of_view_summary(cuts, problem, not _match_cut)
     return RegistrationResult(
         ee_mesh=mesh, displacement=u, facets=facets, facet_regions=boundary.labels,
         element_strain={**element_strain, **element_stress}, reference_geometry=reference_geometry,
@@ -598,7 +620,16 @@ def register(
         summary=summary, timings_s=timings,
         element_youngs_modulus_kpa=np.broadcast_to(np.asarray(element_E, dtype=float), (mesh.n_tets,)).copy(),
         landmarks=placed, landmark_residuals=residuals,
-        frames=frames)
+        frames=frames, surface_node_real=node_real, ei_surface_real=ei_real)
+
+
+def _field_of_view_summary(cuts: dict, problem: FitProblem, excluded: bool) -> dict:
+    """``summary["field_of_view"]``: per lung ("ee", "ei") its ``field_of_view.cut_record`` and
+    how many of its surface points the fit does not match (EE: free boundary nodes, EI: vertices),
+    and ``excluded_from_fit`` (False only for the private ``register(_match_cut=True)``)."""
+    return {"ee": {**cuts["ee"], "unmatched_nodes": int(np.count_nonzero(~problem.surface.matchable))},
+            "ei": {**cuts["ei"], "unmatched_vertices": int(np.count_nonzero(~problem.target.matchable))},
+            "excluded_from_fit": bool(excluded)}
 
 
 def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labels,
@@ -697,6 +728,17 @@ def _mesh_ee_lung(lungs: _Lungs, options: RegistrationOptions, progress) -> _Mes
     mesh = meshing.mesh_mask(lungs.ee_mask, lungs.ee_geometry, size_mm=size, smoothing_mm=smoothing,
                              progress=progress, mesher=options.mesher, surface_size_mm=surface_size)
     return _Meshed(mesh, size, surface_size, smoothing, meshing.mesh_quality(mesh))
+
+
+def _fields_of_view(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: ImageGeometry, lungs: _Lungs,
+                    meshed: _Meshed, ei_surface_size_mm: float) -> tuple[fov.FieldOfView, fov.FieldOfView]:
+    """The EE and EI lungs' fields of view (``field_of_view.FieldOfView``): the faces of the grids
+    as given (the scans' fields of view) that each mask touches, with the margin of the surface
+    made from it: twice the EE level set's smoothing sigma, twice the EI surface's (its size), plus
+    one working voxel (the grids the geometry stages used)."""
+    ee_view = fov.field_of_view(ee_mask, ee_geometry, 2.0 * meshed.smoothing_mm, lungs.ee_geometry.spacing)
+    ei_view = fov.field_of_view(ei_mask, ei_geometry, ei_surface_size_mm, lungs.ei_geometry.spacing)
+    return ee_view, ei_view
 
 
 def _strain(mesh: TetMesh, u: np.ndarray, options: RegistrationOptions):

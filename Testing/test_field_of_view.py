@@ -16,9 +16,8 @@ import numpy as np
 import pytest
 
 from LungFERegLib import field_of_view as fov
-from LungFERegLib import fit, phantom, pipeline, surfaces
+from LungFERegLib import fit, masks, phantom, pipeline, surfaces
 from LungFERegLib.geometry import ImageGeometry
-from LungFERegLib.mesh import boundary_facets
 from LungFERegLib.pipeline import RegistrationOptions
 
 MESH_SIZE = 2.0
@@ -194,3 +193,146 @@ def test_the_fit_terms_leave_the_caps_out():
     everything = fit.SurfaceNodes(np.arange(3), positions, np.ones(3))
     all_target = fit.TargetSurface(points, normals, np.ones(7))
     assert len(fit.spring_planes(positions, everything, all_target, all_target.tree, np.ones(3)).nodes) == 3
+
+
+def test_a_coarsened_working_grid_keeps_its_cap_inside_the_margin(case):
+    """The pipeline builds surfaces from masks coarsened by integer blocks (``masks.coarsened``),
+    whose last block may end past the grid's face or stop short of it. Detected on the grid as
+    given, with one working voxel in the margin, the view still holds the coarse surface's cap at
+    both ends of an axis whose length is no multiple of the block."""
+    ks = np.flatnonzero(case.ei_mask.any(axis=(1, 2)))
+    first, last = EI_CROP, ks.max() - 7  # cut at the base and at the apex
+    assert (last + 1 - first) % 3 != 0
+    mask = case.ei_mask[first:last + 1]
+    g = case.geometry
+    origin = g.index_to_lps(np.array([[0.0, 0.0, first]]))[0]
+    geometry = ImageGeometry((g.size[0], g.size[1], last + 1 - first), g.spacing, tuple(origin), g.direction)
+    coarse, coarse_geometry = masks.coarsened(mask, geometry, (2, 2, 3))
+    size = min(coarse_geometry.spacing)
+    points, triangles = surfaces.mask_surface(coarse, coarse_geometry, size_mm=size)
+    view = fov.field_of_view(mask, geometry, size, coarse_geometry.spacing)
+    assert [face.direction for face in view.faces] == ["inferior", "superior"]
+    normals = surfaces.vertex_normals(points, triangles)
+    on_cap = np.abs(normals[:, 2]) > 0.99  # the flat caps at both ends (the lung has no flat part)
+    assert on_cap.sum() > 50 and view.outside(points[on_cap]).all()
+    beyond = view.beyond_mm(points)
+    assert beyond.max() < 0.5 * coarse_geometry.spacing[2] + 0.05  # no surface far past the faces
+
+
+# --------------------------------------------------------------------------- the pipeline
+
+def register(ee: tuple, ei: tuple, case: phantom.Phantom, match: bool = False,
+             fine: str = "pressure-field") -> pipeline.RegistrationResult:
+    """One masks-only run (mesh 2 mm) of EE (mask, grid) to EI (mask, grid), the outputs on the
+    phantom's grid."""
+    return pipeline.register(*ee, *ei, RegistrationOptions(mesh_size_mm=MESH_SIZE, fine=fine),
+                             fixed_mask=case.fixed_mask, fixed_geometry=case.geometry, reference_geometry=case.geometry,
+                             _match_cut=match)
+
+
+@pytest.fixture(scope="module")
+def runs(case):
+    """Pressure-field runs by (which grid is cropped: None, "ei" or "ee"; the private match
+    switch), each with the warnings it logged."""
+    cache: dict = {}
+
+    def get(which: str | None, match: bool = False):
+        if (which, match) not in cache:
+            ee, ei = (case.ee_mask, case.geometry), (case.ei_mask, case.geometry)
+            if which == "ei":
+                ei = cropped(case.ei_mask, case.geometry, EI_CROP)
+            elif which == "ee":
+                ee = cropped(case.ee_mask, case.geometry, EE_CROP)
+            records: list[logging.LogRecord] = []
+            handler = logging.Handler(logging.WARNING)
+            handler.emit = records.append
+            logger = logging.getLogger("LungFERegLib")
+            logger.addHandler(handler)
+            try:
+                cache[which, match] = register(ee, ei, case, match), [r.getMessage() for r in records]
+            finally:
+                logger.removeHandler(handler)
+        return cache[which, match]
+
+    return get
+
+
+def near_cut_error(result: pipeline.RegistrationResult, case: phantom.Phantom, which: str) -> tuple[float, float]:
+    """(RMS displacement error against the truth, mm; mean error of u_z, mm) over the EE nodes
+    near the cut: those whose true EI position (EI cut) or EE position (EE cut) lies less than
+    6 mm above the cut plane, or below it."""
+    points = result.ee_mesh.points
+    truth = phantom.truth_displacement_at(points, case.parameters["map"])
+    crop = EI_CROP if which == "ei" else EE_CROP
+    plane_z = case.geometry.index_to_lps(np.array([[0.0, 0.0, crop - 0.5]]))[0, 2]
+    z = points[:, 2] + (truth[:, 2] if which == "ei" else 0.0)
+    near = z < plane_z + 6.0
+    assert near.sum() > 300
+    error = result.displacement[near] - truth[near]
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1)))), float(error[:, 2].mean())
+
+
+def test_an_uncut_case_is_reported_uncut_and_fits_as_before(runs):
+    result, warnings = runs(None)
+    views = result.summary["field_of_view"]
+    assert not views["ee"]["cut"] and not views["ei"]["cut"] and views["excluded_from_fit"]
+    assert views["ee"]["unmatched_nodes"] == views["ei"]["unmatched_vertices"] == 0
+    errors = result.summary["surface_error"]
+    assert errors["left_out"] == {"predicted_nodes": 0, "ei_vertices": 0}
+    assert {k: errors[k] for k in errors["whole_surface"]} == errors["whole_surface"]
+    assert not [w for w in warnings if "field of view" in w]
+    assert result.surface_node_real.all() and result.ei_surface_real.all()
+    # with nothing cut the exclusion is a no-op: the same fit to the last bit
+    np.testing.assert_array_equal(runs(None, match=True)[0].displacement, result.displacement)
+
+
+@pytest.mark.parametrize("which", ["ei", "ee"])
+def test_the_cut_is_detected_warned_about_and_in_the_summary(runs, case, which):
+    result, warnings = runs(which)
+    views = result.summary["field_of_view"]
+    other = "ee" if which == "ei" else "ei"
+    assert views[which]["cut"] and not views[other]["cut"]
+    (face,) = views[which]["faces"]
+    mask = case.ei_mask if which == "ei" else case.ee_mask
+    crop = EI_CROP if which == "ei" else EE_CROP
+    assert (face["axis"], face["array_axis"], face["side"], face["index"]) == ("k", 0, "first", 0)
+    assert face["voxels"] == int(mask[crop].sum()) and face["direction"] == "inferior"
+    assert 0.05 < views[which]["cut_fraction"] < 0.3
+    unmatched = views["ei"]["unmatched_vertices"] if which == "ei" else views["ee"]["unmatched_nodes"]
+    assert unmatched > 50
+    (warning,) = [w for w in warnings if "field of view" in w]
+    assert f"the {which.upper()} lung mask" in warning and "k = 0 (inferior" in warning
+    assert f"{100 * views[which]['cut_fraction']:.1f} %" in warning
+
+
+@pytest.mark.parametrize("which", ["ei", "ee"])
+def test_the_real_surface_error_stays_near_the_uncut_one_and_the_whole_shows_the_cut(runs, which):
+    """Uncut, the pressure field's Hausdorff distance is 6.8 % (mean 0.23 mm); cut, over the real
+    surface 4.0 % (EI) and 4.6 % (EE) (mean 0.13 / 0.12 mm; the cut also takes the recess tips,
+    where the worst points lie), over the whole surface 12.3 % and 35 %: the EE nodes below the EI
+    scan, or the EI lung below the EE scan, have no partner."""
+    uncut = runs(None)[0].summary["surface_error"]
+    errors = runs(which)[0].summary["surface_error"]
+    assert errors["hausdorff_percent"] <= uncut["hausdorff_percent"] + 0.5
+    assert errors["mean_mm"] <= uncut["mean_mm"] + 0.05
+    assert errors["whole_surface"]["hausdorff_percent"] >= uncut["hausdorff_percent"] + 4.0
+    assert errors["whole_surface"]["hausdorff_percent"] >= errors["hausdorff_percent"] + 6.0
+    assert errors["left_out"]["predicted_nodes"] > 50 and errors["left_out"]["ei_vertices"] > 500
+
+
+@pytest.mark.parametrize("which", ["ei", "ee"])
+def test_the_fit_is_not_dragged_by_the_cap(runs, case, which):
+    """Near the cut (nodes within 6 mm of the cut plane, or past it), against the analytic truth:
+    matching the cap as lung surface holds the EE base up at the EI cap (EI cut: RMS 3.3 mm, u_z
+    3.1 mm too high) or pulls the EE cap down onto the EI diaphragm (EE cut: 3.5 mm, 3.4 mm too
+    low); left out, the mechanics carries those nodes (2.2 mm, u_z 1.9 mm too high, in both: the
+    lung beyond the cut is unknown, and the loads fitted elsewhere move it less). Uncut: 0.65 /
+    0.73 mm."""
+    matched, matched_dz = near_cut_error(runs(which, match=True)[0], case, which)
+    excluded, excluded_dz = near_cut_error(runs(which)[0], case, which)
+    uncut, _ = near_cut_error(runs(None)[0], case, which)
+    assert excluded < 0.75 * matched
+    assert abs(excluded_dz) < 0.75 * abs(matched_dz)
+    assert uncut < excluded  # what the cut costs: the surface beyond it is unknown
+    assert not runs(which, match=True)[0].summary["field_of_view"]["excluded_from_fit"]
+
