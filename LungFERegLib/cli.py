@@ -61,8 +61,17 @@ def print_summary(summary: dict) -> None:
     mesh, err, t = summary["mesh"], summary["surface_error"], summary["timings_s"]
     print(f"mesh: {mesh['nodes']} nodes, {mesh['tets']} tets, min dihedral {mesh['min_dihedral_deg']:.1f} deg, "
           f"{mesh['inverted_elements']} inverted after the fit")
-    print(f"surface error: Hausdorff {err['hausdorff_mm']:.2f} mm ({err['hausdorff_percent']:.2f} % of "
-          f"{err['characteristic_length_mm']:.1f} mm), HD95 {err['hd95_mm']:.2f} mm, mean {err['mean_mm']:.2f} mm")
+    views = summary.get("field_of_view", {})
+    cut = {name.upper(): ", ".join(face["direction"] for face in views[name]["faces"])
+           for name in ("ee", "ei") if views.get(name, {}).get("cut")}
+    print(f"surface error{' (real surface)' if cut else ''}: Hausdorff {err['hausdorff_mm']:.2f} mm "
+          f"({err['hausdorff_percent']:.2f} % of {err['characteristic_length_mm']:.1f} mm), "
+          f"HD95 {err['hd95_mm']:.2f} mm, mean {err['mean_mm']:.2f} mm")
+    if cut:  # a lung touches its grid's border: the headline leaves the cut out, here is the whole
+        whole = err["whole_surface"]
+        print(f"field of view: cut ({'; '.join(f'{name}: {faces}' for name, faces in cut.items())}); whole surface "
+              f"with the cut: Hausdorff {whole['hausdorff_mm']:.2f} mm ({whole['hausdorff_percent']:.2f} %), "
+              f"mean {whole['mean_mm']:.2f} mm")
     s = summary["strain"]
     print("strain mean±sd: " + ", ".join(f"{c} {s[c]['mean']:+.3f}±{s[c]['std']:.3f}" for c in ("xx", "yy", "zz", "J")))
     fine = summary.get("loads", {}).get("fine_info", {})

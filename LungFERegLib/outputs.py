@@ -122,12 +122,17 @@ def _write_meshes(result: RegistrationResult, folder: Path, export_suffixes: tup
     nodes = result.boundary_nodes
     local = np.searchsorted(nodes, result.facets)
     length = result.summary["surface_error"]["characteristic_length_mm"]
+    node_real = np.ones(len(nodes), bool) if result.surface_node_real is None else result.surface_node_real
+    ei_real = (np.ones(len(result.ei_surface_points), bool) if result.ei_surface_real is None
+               else result.ei_surface_real)
     mesh_io.write_vtp(folder / "surface_error.vtp", (mesh.points + result.displacement)[nodes], local,
                       {"distance_mm": result.surface_distance_mm,
-                       "distance_percent": 100.0 * result.surface_distance_mm / length})
+                       "distance_percent": 100.0 * result.surface_distance_mm / length,
+                       "real_surface": node_real.astype(np.uint8)})
     mesh_io.write_vtp(folder / "boundary_regions.vtp", mesh.points[nodes], local, {},
                       cell_data={"region": result.facet_regions.astype(np.int32)})
-    mesh_io.write_vtp(folder / "surface_ei.vtp", result.ei_surface_points, result.ei_surface_triangles, {})
+    mesh_io.write_vtp(folder / "surface_ei.vtp", result.ei_surface_points, result.ei_surface_triangles,
+                      {"real_surface": ei_real.astype(np.uint8)})
 
 
 def _json_default(value):

@@ -62,10 +62,14 @@ def write_report(result, path: Path, extras: dict | None = None) -> Path:
     axes[1, 0].set_title("linear strain, lung voxels"); axes[1, 0].legend(fontsize=8, loc="upper right")
     axes[1, 1].hist(result.grid_strain.inside_values("J"), bins=60, histtype="stepfilled", color="tab:green")
     axes[1, 1].set_title("Jacobian J")
-    axes[1, 2].hist(result.surface_distance_mm, bins=60, histtype="stepfilled", color="tab:red")
+    real = (np.ones(len(result.surface_distance_mm), bool) if result.surface_node_real is None
+            else result.surface_node_real)
+    axes[1, 2].hist(result.surface_distance_mm[real], bins=60, histtype="stepfilled", color="tab:red")
     err = result.summary["surface_error"]
+    views = result.summary.get("field_of_view", {})
+    cut = " (real surface)" if any(views.get(name, {}).get("cut") for name in ("ee", "ei")) else ""
     axes[1, 2].set_title(f"surface distance to EI (mm): HD {err['hausdorff_mm']:.2f} "
-                         f"({err['hausdorff_percent']:.2f} %), HD95 {err['hd95_mm']:.2f}")
+                         f"({err['hausdorff_percent']:.2f} %), HD95 {err['hd95_mm']:.2f}{cut}")
 
     points = result.ee_mesh.points
     centroids = points[result.facets].mean(axis=1)

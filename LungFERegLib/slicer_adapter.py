@@ -597,13 +597,15 @@ def hyperelastic_iterations_from_gui(iterations: int, fine_method: str) -> int |
 
 def mask_border_note(mask: np.ndarray, what: str) -> str | None:
     """A warning when a lung/region mask (k, j, i) touches the border of its grid, i.e. the image
-    it was read on may not contain all of it (the fit would treat the cut as lung surface)."""
+    it was read on may not contain all of it (the fit leaves the cut out, ``field_of_view``; the
+    log names the faces and the share of the surface)."""
     m = np.asarray(mask, dtype=bool)
     faces = (m[0], m[-1], m[:, 0], m[:, -1], m[:, :, 0], m[:, :, -1])
     if not any(face.any() for face in faces):
         return None
     return (f"the {what} mask touches the border of the grid it was read on: part of it may lie outside "
-            "that image; check the segment or give a volume that contains it")
+            "that image, and the fit leaves that edge out of the surface matching and of the surface error; "
+            "check the segment or give a volume that contains it")
 
 
 def optional_path(value) -> str | None:

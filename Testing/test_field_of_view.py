@@ -10,13 +10,18 @@ against the phantom's analytic truth near the cut, with the exclusion and with t
 
 from __future__ import annotations
 
+import json
 import logging
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from LungFERegLib import field_of_view as fov
-from LungFERegLib import fit, masks, phantom, pipeline, surfaces
+from LungFERegLib import fit, io, masks, mesh_io, phantom, pipeline, surfaces
+from LungFERegLib.cli import main
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.pipeline import RegistrationOptions
 
@@ -336,3 +341,26 @@ def test_the_fit_is_not_dragged_by_the_cap(runs, case, which):
     assert uncut < excluded  # what the cut costs: the surface beyond it is unknown
     assert not runs(which, match=True)[0].summary["field_of_view"]["excluded_from_fit"]
 
+
+def test_lungfereg_run_on_a_cut_ei_lung_keeps_the_output_contract(case, tmp_path, capsys):
+    """The command line on an EI mask cut by its (smaller) grid: exit 0, the CLI contract checker
+    passes, ``summary.json`` has ``field_of_view`` and ``surface_error.whole_surface``, the
+    surface files mark the real surface, and the printed summary names the cut."""
+    ei_mask, ei_geometry = cropped(case.ei_mask, case.geometry, EI_CROP)
+    io.write_image(tmp_path / "ee.nii.gz", case.ee_mask.astype(np.uint8), case.geometry)
+    io.write_image(tmp_path / "ei.nii.gz", ei_mask.astype(np.uint8), ei_geometry)
+    io.write_image(tmp_path / "fixed.nii.gz", case.fixed_mask.astype(np.uint8), case.geometry)
+    out = tmp_path / "out"
+    assert main(["run", "--ee", str(tmp_path / "ee.nii.gz"), "--ei", str(tmp_path / "ei.nii.gz"), "--out", str(out),
+                 "--fixed", str(tmp_path / "fixed.nii.gz"), "--mesh-size", str(MESH_SIZE), "--fine", "none"]) == 0
+    printed = capsys.readouterr().out
+    assert "field of view: cut (EI: inferior); whole surface with the cut" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["field_of_view"]["ei"]["faces"][0]["direction"] == "inferior"
+    assert summary["surface_error"]["whole_surface"]["hausdorff_mm"] >= summary["surface_error"]["hausdorff_mm"]
+    _, _, point_data, _ = mesh_io.read_vtp(out / "surface_error.vtp")
+    assert 0 < point_data["real_surface"].sum() < len(point_data["real_surface"])
+    checker = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "check_run_output.py"
+    if checker.exists():
+        proc = subprocess.run([sys.executable, str(checker), str(out)], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
