@@ -364,3 +364,26 @@ def test_lungfereg_run_on_a_cut_ei_lung_keeps_the_output_contract(case, tmp_path
     if checker.exists():
         proc = subprocess.run([sys.executable, str(checker), str(out)], capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_a_cut_on_an_oblique_anisotropic_permuted_grid_is_found_and_left_out(anisotropic):
+    """End to end on the oblique phantom with anisotropic voxels (0.6, 0.7, 0.9 mm), its EI grid
+    cropped at the base and its axes permuted and flipped (the cut is then the last i layer): the
+    summary names that face, facing inferior (its normal 12 degrees off -z), with a margin of the
+    EI surface's 0.6 mm plus the 0.9 mm voxel across it, and the real-surface error stays near the
+    uncut fit's (Hausdorff 4.6 against 6.3 %) while the whole-surface one shows the cut (18.3 %)."""
+    g = anisotropic.geometry
+    first = int(np.flatnonzero(anisotropic.ei_mask.any(axis=(1, 2))).min()) + 14
+    ei, ei_geometry = regridded(*cropped(anisotropic.ei_mask, g, first), (2, 0, 1), (True, False, False))
+    options = RegistrationOptions(mesh_size_mm=MESH_SIZE, fine="pressure-field")
+    kwargs = dict(fixed_mask=anisotropic.fixed_mask, fixed_geometry=g)
+    cut = pipeline.register(anisotropic.ee_mask, g, ei, ei_geometry, options, **kwargs)
+    uncut = pipeline.register(anisotropic.ee_mask, g, anisotropic.ei_mask, g, options, **kwargs)
+    (face,) = cut.summary["field_of_view"]["ei"]["faces"]
+    assert (face["axis"], face["array_axis"], face["side"]) == ("i", 2, "last")
+    assert face["index"] == ei_geometry.size[0] - 1 and face["direction"] == "inferior"
+    assert face["voxels"] == int(anisotropic.ei_mask[first].sum())
+    assert face["margin_mm"] == pytest.approx(min(ei_geometry.spacing) + ei_geometry.spacing[0])
+    errors, reference = cut.summary["surface_error"], uncut.summary["surface_error"]
+    assert errors["hausdorff_percent"] <= reference["hausdorff_percent"] + 0.5
+    assert errors["whole_surface"]["hausdorff_percent"] >= reference["hausdorff_percent"] + 3.0
