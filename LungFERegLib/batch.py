@@ -38,7 +38,7 @@ STATUS_OK, STATUS_INPUT_ERROR, STATUS_ERROR = "ok", "input_error", "error"
 #: CTs that the fit would take, a calibration check across subjects (fit.image).
 SUMMARY_COLUMNS = ("subject", "status", "error", "nodes", "tets", "inverted_elements", "hausdorff_mm",
                    "hausdorff_percent", "hd95_mm", "mean_mm", "strain_xx_mean", "strain_yy_mean",
-                   "strain_zz_mean", "J_mean", "volume_ratio", "ee_inside_ei_fraction", "fine",
+                   "strain_zz_mean", "J_mean", "volume_ratio", "ee_inside_ei_fraction", "field_of_view_cut", "fine",
                    "ei_offset_suggested_HU", "time_s", "output")
 
 
@@ -141,9 +141,20 @@ def summary_row(case: BatchCase, out: Path, summary: dict | None, status: str, e
                    strain_xx_mean=strain["xx"]["mean"], strain_yy_mean=strain["yy"]["mean"],
                    strain_zz_mean=strain["zz"]["mean"], J_mean=strain["J"]["mean"],
                    volume_ratio=summary["masks"]["volume_ratio"],
-                   ee_inside_ei_fraction=summary["masks"].get("ee_inside_ei_fraction"), fine=summary["options"]["fine"],
+                   ee_inside_ei_fraction=summary["masks"].get("ee_inside_ei_fraction"),
+                   field_of_view_cut=field_of_view_cut(summary), fine=summary["options"]["fine"],
                    ei_offset_suggested_HU=summary["loads"]["fine_info"].get("ei_offset_suggested_HU"))
     return row
+
+
+def field_of_view_cut(summary: dict) -> str | None:
+    """The lungs a field of view cuts and where, e.g. "EI: inferior" ("" when none; None for a
+    summary from before issue 31, which did not look)."""
+    views = summary.get("field_of_view")
+    if views is None:
+        return None
+    return "; ".join(f"{name.upper()}: " + ", ".join(face["direction"] for face in views[name]["faces"])
+                     for name in ("ee", "ei") if views[name]["cut"])
 
 
 def case_inputs(case: BatchCase):
