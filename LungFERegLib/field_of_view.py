@@ -214,11 +214,16 @@ def cut_record(view: FieldOfView, points: np.ndarray, triangles: np.ndarray) -> 
 
 def warn_if_cut(what: str, record: dict) -> None:
     """Log a warning naming the lung (``what``, e.g. "EI"), the cut faces and the share of its
-    surface they make, when ``record`` (``cut_record``) says it is cut."""
+    surface they make, when ``record`` (``cut_record``) says it is cut; only a note (info) when no
+    surface reaches the faces (the voxels there were a small part the mask's clean-up dropped)."""
     if not record["cut"]:
         return
     faces = ", ".join(f"{face['axis']} = {face['index']} ({face['direction']}, {face['voxels']} voxels)"
                       for face in record["faces"])
+    if record["cut_area_mm2"] == 0.0:
+        log.info("the %s lung mask touches the border of its grid at %s, but its surface does not reach it (only "
+                 "small parts that the clean-up dropped lie there)", what, faces)
+        return
     log.warning("the %s lung mask touches the border of its grid at %s: it is cut by the field of view, and "
                 "%.1f %% of its surface there is the scan's edge, not the lung's; that part is left out of the "
                 "surface matching and of the real-surface error", what, faces, 100.0 * record["cut_fraction"])

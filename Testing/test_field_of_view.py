@@ -387,3 +387,19 @@ def test_a_cut_on_an_oblique_anisotropic_permuted_grid_is_found_and_left_out(ani
     errors, reference = cut.summary["surface_error"], uncut.summary["surface_error"]
     assert errors["hausdorff_percent"] <= reference["hausdorff_percent"] + 0.5
     assert errors["whole_surface"]["hausdorff_percent"] >= reference["hausdorff_percent"] + 3.0
+
+
+def test_a_stray_voxel_on_the_border_is_a_note_not_a_warning(case, caplog):
+    """A mask whose only border voxels belong to a speck the clean-up drops touches the grid but
+    its surface does not: the record says cut with no cut area, and the log says so at info."""
+    mask = case.ei_mask.copy()
+    mask[0, 5, 5] = True  # far from the lung, in the first slice
+    face = fov.border_contact(mask, case.geometry)[0]
+    assert (face.axis, face.index, face.voxels) == ("k", 0, 1)
+    clean, _ = masks.clean_lung_mask(mask, case.geometry)
+    points, triangles = surfaces.mask_surface(clean, case.geometry, size_mm=0.6)
+    record = fov.cut_record(fov.field_of_view(mask, case.geometry, 0.6), points, triangles)
+    assert record["cut"] and record["cut_area_mm2"] == 0.0
+    with caplog.at_level(logging.INFO, logger="LungFERegLib.field_of_view"):
+        fov.warn_if_cut("EI", record)
+    assert [r.levelname for r in caplog.records] == ["INFO"] and "does not reach it" in caplog.records[0].message
