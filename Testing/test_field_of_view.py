@@ -20,10 +20,12 @@ import numpy as np
 import pytest
 
 from LungFERegLib import field_of_view as fov
-from LungFERegLib import fit, io, masks, mesh_io, phantom, pipeline, surfaces
+from LungFERegLib import fit, io, masks, mesh_io, phantom, pipeline, regions, surfaces
 from LungFERegLib.cli import main
 from LungFERegLib.geometry import ImageGeometry
+from LungFERegLib.mesh import boundary_facets
 from LungFERegLib.pipeline import RegistrationOptions
+from test_regions_fitting import ellipsoid_mesh
 
 MESH_SIZE = 2.0
 #: the EI grid starts 24 slices up the phantom's grid, 8.4 mm above the EI lung's lowest voxel and
@@ -403,3 +405,15 @@ def test_a_stray_voxel_on_the_border_is_a_note_not_a_warning(case, caplog):
     with caplog.at_level(logging.INFO, logger="LungFERegLib.field_of_view"):
         fov.warn_if_cut("EI", record)
     assert [r.levelname for r in caplog.records] == ["INFO"] and "does not reach it" in caplog.records[0].message
+
+
+def test_a_problem_with_no_lung_surface_left_is_refused_before_the_assembly():
+    """A view that holds none of the EE surface leaves the fit nothing to match: InputError."""
+    mesh = ellipsoid_mesh()
+    facets, _ = boundary_facets(mesh.tets)
+    labelled = regions.label_boundary(mesh, facets, 3.0)
+    nodes = np.unique(facets)
+    target = fit.target_surface(mesh.points[nodes], np.searchsorted(nodes, facets))
+    everything = fov.FieldOfView((fov.GridFace("k", "first", 0, 1, (0.0, 0.0, -1.0), "inferior", -1e6),), (0.0,))
+    with pytest.raises(fov.InputError, match="no lung surface is left to fit"):
+        fit.build_problem(mesh, labelled, target, 1.0, 0.3, 3.0, ee_view=everything)

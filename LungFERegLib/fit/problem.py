@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from ..fem import LinearSolver, assemble_stiffness, make_solver, node_dofs
 from ..field_of_view import UNCUT, FieldOfView
 from ..geometry import ImageGeometry
+from ..io import InputError
 from ..mesh import TetMesh, facet_normals, tet_signed_volumes
 from ..regions import BoundaryRegions
 from ..surfaces import vertex_normals
@@ -227,12 +228,17 @@ def build_problem(mesh: TetMesh, regions: BoundaryRegions, target: TargetSurface
     factor_method: the method of K's solver (default solver_method); lung_height_mm defaults to
     the mesh's z extent (LPS +z superior). progress: the assembly's callback. ee_view: the EE
     lung's ``FieldOfView``: its surface nodes outside it are not matched (the target carries the
-    EI lung's, ``target_surface(view=...)``)."""
+    EI lung's, ``target_surface(view=...)``). InputError, before any assembly, when no matchable
+    EE or EI surface is left."""
+    surface = surface_nodes(mesh, regions, ee_view)
+    if not (surface.matchable_area_mm2 > 0 and target.matchable_area_mm2 > 0):
+        raise InputError("no lung surface is left to fit: the field of view cuts away all of the EE or of the EI "
+                         "lung's free surface; check the masks' grids")
     stiffness = assemble_stiffness(mesh, youngs_modulus_kpa, poisson_ratio, progress=progress)
     solver = make_solver(stiffness, node_dofs(regions.fixed_nodes), points=mesh.points,
                          method=factor_method or solver_method)
     height = float(np.ptp(mesh.points[:, 2])) if lung_height_mm is None else float(lung_height_mm)
-    return FitProblem(mesh, regions, surface_nodes(mesh, regions, ee_view), target, stiffness, solver,
+    return FitProblem(mesh, regions, surface, target, stiffness, solver,
                       youngs_modulus_kpa, float(poisson_ratio), float(mesh_size_mm), height, solver_method, images,
                       tuple(terms), ee_view)
 
