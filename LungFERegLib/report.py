@@ -445,14 +445,17 @@ def _histograms(axes, result) -> None:
     axes[1].set_ylabel("share of lung voxels (%)")
     axes[1].legend(fontsize=10, loc="best")
 
-    distance = result.surface_distance_mm
+    real = getattr(result, "surface_node_real", None)
+    distance = result.surface_distance_mm if real is None else result.surface_distance_mm[real]
     err = result.summary["surface_error"]
+    views = result.summary.get("field_of_view", {})
+    cut = ", real surface" if any(views.get(name, {}).get("cut") for name in ("ee", "ei")) else ""
     counts, edges = np.histogram(distance, bins=80)
     axes[2].stairs(100.0 * counts / max(distance.size, 1), edges, fill=True, color="tab:red", alpha=0.8)
     axes[2].axvline(err["hd95_mm"], color="black", lw=1.2, ls="--", label=f"HD95 {err['hd95_mm']:.2f} mm")
     axes[2].axvline(err["mean_mm"], color="black", lw=1.2, label=f"mean {err['mean_mm']:.2f} mm")
     axes[2].set_title(f"distance of the predicted EI surface to the EI surface\nHausdorff {err['hausdorff_mm']:.2f} mm "
-                      f"({err['hausdorff_percent']:.2f} % of {err['characteristic_length_mm']:.0f} mm)", fontsize=12)
+                      f"({err['hausdorff_percent']:.2f} % of {err['characteristic_length_mm']:.0f} mm{cut})", fontsize=12)
     axes[2].set_xlabel("distance (mm)")
     axes[2].set_ylabel("share of boundary nodes (%)")
     axes[2].legend(fontsize=10, loc="best")
