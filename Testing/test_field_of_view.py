@@ -417,3 +417,33 @@ def test_a_problem_with_no_lung_surface_left_is_refused_before_the_assembly():
     everything = fov.FieldOfView((fov.GridFace("k", "first", 0, 1, (0.0, 0.0, -1.0), "inferior", -1e6),), (0.0,))
     with pytest.raises(fov.InputError, match="no lung surface is left to fit"):
         fit.build_problem(mesh, labelled, target, 1.0, 0.3, 3.0, ee_view=everything)
+
+
+def test_the_image_step_leaves_out_voxels_mapped_beyond_the_ei_scan(case, monkeypatch):
+    """EI CT and mask cut 8.4 mm above the EI lung's base: the EE voxels whose tissue descends
+    past the EI scan's last slice have no EI intensity, and drop out of the image term instead of
+    comparing with the border slice's values. Measured near the cut (nodes within 6 mm of it or
+    past it, against the truth): 0.52 mm RMS left out, 0.57 mm compared with the border (uncut
+    0.43); over the whole lung 0.32 against 0.34 mm."""
+    from LungFERegLib.fit import image_mismatch
+
+    ei_mask, ei_geometry = cropped(case.ei_mask, case.geometry, EI_CROP)
+
+    def image_run():
+        return pipeline.register(case.ee_mask, case.geometry, ei_mask, ei_geometry,
+                                 RegistrationOptions(mesh_size_mm=MESH_SIZE, fine="image"),
+                                 fixed_mask=case.fixed_mask, fixed_geometry=case.geometry,
+                                 reference_geometry=case.geometry, ee_ct=case.ee_ct, ei_ct=case.ei_ct[EI_CROP:],
+                                 ei_ct_geometry=ei_geometry)
+
+    def whole_error(result) -> float:
+        truth = phantom.truth_displacement_at(result.ee_mesh.points, case.parameters["map"])
+        return float(np.sqrt(np.mean(np.sum((result.displacement - truth) ** 2, axis=1))))
+
+    left_out = image_run()
+    at_level = image_mismatch.ImageMismatch.at_level.__func__
+    monkeypatch.setattr(image_mismatch.ImageMismatch, "at_level",
+                        classmethod(lambda cls, *args, view=None, **fields: at_level(cls, *args, **fields)))
+    bordered = image_run()
+    assert near_cut_error(left_out, case, "ei")[0] < 0.95 * near_cut_error(bordered, case, "ei")[0]
+    assert whole_error(left_out) < whole_error(bordered)

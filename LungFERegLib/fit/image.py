@@ -361,7 +361,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
         level_unknowns.append(fixed_free if basis is None else basis.shape[1])
         mismatch = ImageMismatch.at_level(sigma, ee_ct, ee_geometry, ei_ct, ei_geometry, tuple(kji.T), mesh=mesh,
                                           shape_gradients=gradients, voxels=voxels, tet_of_voxel=lung.tet_of_voxel,
-                                          weights=lung.weights, shape_functions=shape_functions)
+                                          weights=lung.weights, shape_functions=shape_functions,
+                                          view=images.ei_geometry)
 
         def report(rms_hu: float, sigma: float = sigma) -> None:
             image_rms.append(rms_hu)

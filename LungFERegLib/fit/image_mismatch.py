@@ -65,6 +65,13 @@ def sample_with_gradient(image: np.ndarray, geometry: ImageGeometry, points_lps:
     return value, d_index @ np.linalg.inv(a)  # dI/dx = dI/dijk  dijk/dx
 
 
+def inside_grid(geometry: ImageGeometry, points_lps: np.ndarray) -> np.ndarray:
+    """(p,) bool: LPS points (p, 3) mm within the voxel centres of ``geometry`` (where an image on
+    it has a value to interpolate, not an extrapolated border one)."""
+    ijk = geometry.lps_to_index(points_lps)
+    return np.all((ijk >= 0.0) & (ijk <= np.asarray(geometry.size) - 1.0), axis=1)
+
+
 def crop_box(index_points: np.ndarray, shape_kji: tuple[int, int, int], pad: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     """Index box (lo, hi) in (k, j, i) order, hi exclusive, around continuous (k, j, i) points
@@ -156,7 +163,10 @@ class ImageMismatch:
     voxels (EE voxel centres ``voxels`` (v, 3) LPS mm in tets ``tet_of_voxel`` with barycentric
     ``weights`` (v, 4); ``shape_functions`` (v, n) their P1 interpolation), the EI CT ``moving``
     (k, j, i) on ``moving_geometry`` with its ``index_gradients``, ``reference`` = I_EE + 1000 at the
-    voxels, spread s (HU) and Huber threshold (HU). ``shape_gradients``: the mesh's P1 gradients."""
+    voxels, spread s (HU) and Huber threshold (HU). ``shape_gradients``: the mesh's P1 gradients.
+    ``view``: the whole EI scan's grid (``moving`` may be a crop of it); a voxel mapped beyond it
+    has no EI intensity to compare with (the lung left the scan's field of view) and drops out of
+    the term (residual, derivative and offset coupling 0) instead of reading the border's value."""
 
     mesh: TetMesh
     shape_gradients: np.ndarray
@@ -170,6 +180,7 @@ class ImageMismatch:
     reference: np.ndarray
     spread: float
     threshold: float
+    view: ImageGeometry | None = None
 
     @classmethod
     def at_level(cls, sigma_mm: float, ee_ct: np.ndarray, ee_geometry: ImageGeometry, ei_ct: np.ndarray,
@@ -192,7 +203,13 @@ class ImageMismatch:
         deformation = displacement_gradient(self.mesh, displacement, self.shape_gradients) + np.eye(3)
         volume_ratio = determinant(deformation)[self.tet_of_voxel]
         value = value + shift
-        return ImageState(volume_ratio * (value - AIR_HU) - self.reference, value, gradient, deformation, volume_ratio)
+        residual = volume_ratio * (value - AIR_HU) - self.reference
+        if self.view is not None:
+            seen = inside_grid(self.view, positions)
+            if not seen.all():
+                residual, volume_ratio = np.where(seen, residual, 0.0), np.where(seen, volume_ratio, 0.0)
+                value, gradient = np.where(seen, value, AIR_HU), np.where(seen[:, None], gradient, 0.0)
+        return ImageState(residual, value, gradient, deformation, volume_ratio)
 
     def energy(self, state: ImageState) -> float:
         """sum_v huber(r_v) / (N s^2), dimensionless."""
