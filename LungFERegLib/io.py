@@ -87,6 +87,19 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
 
 
 
+def _header_reader(path: Path) -> sitk.ImageFileReader:
+    """A SimpleITK reader of ``path`` with its header read; InputError for a missing, unsupported
+    or unreadable file."""
+    _check_image_path(path)
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(str(path))
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError as exc:
+        raise InputError(f"{path}: cannot be read as an image ({exc.args[0].splitlines()[0]})") from exc
+    return reader
+
+
 def read_image_box(path: str | os.PathLike, start_kji, stop_kji) -> np.ndarray:
     """A box of a scalar image file: ``array[k0:k1, j0:j1, i0:i1]`` of its (k, j, i) array, with
     start_kji = (k0, j0, i0) and stop_kji = (k1, j1, i1) (numpy order, stop exclusive, within the
@@ -94,11 +107,8 @@ def read_image_box(path: str | os.PathLike, start_kji, stop_kji) -> np.ndarray:
     that can stream (NRRD, MetaImage, plain NIfTI) read no more of the file, and the memory is
     the box's; compressed files are decompressed up to its end."""
     path = Path(path)
-    _check_image_path(path)
-    reader = sitk.ImageFileReader()
-    reader.SetFileName(str(path))
+    reader = _header_reader(path)
     try:
-        reader.ReadImageInformation()
         if reader.GetNumberOfComponents() != 1:  # checked first: a region of a vector NIfTI crashes SimpleITK 2.6
             raise InputError(f"{path}: expected a scalar image, this one has {reader.GetNumberOfComponents()} components")
         shape = tuple(reversed(reader.GetSize()))
@@ -369,13 +379,7 @@ def commit_output_folder(tmp_dir: Path, out_dir: str | os.PathLike) -> Path:
 def geometry_of_file(path: str | os.PathLike) -> ImageGeometry:
     """The LPS grid geometry of an image file, read from its header only."""
     path = Path(path)
-    _check_image_path(path)
-    reader = sitk.ImageFileReader()
-    reader.SetFileName(str(path))
-    try:
-        reader.ReadImageInformation()
-    except RuntimeError as exc:
-        raise InputError(f"{path}: cannot be read as an image ({exc.args[0].splitlines()[0]})") from exc
+    reader = _header_reader(path)
     if reader.GetDimension() != 3:
         raise InputError(f"{path}: expected a 3-D image, got {reader.GetDimension()}-D")
     return ImageGeometry(tuple(int(n) for n in reader.GetSize()), tuple(reader.GetSpacing()),
