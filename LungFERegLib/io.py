@@ -86,7 +86,6 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, ImageGeometry]:
     return sitk.GetArrayFromImage(image), geometry_of(image)
 
 
-
 def _header_reader(path: Path) -> sitk.ImageFileReader:
     """A SimpleITK reader of ``path`` with its header read; InputError for a missing, unsupported
     or unreadable file."""
