@@ -23,6 +23,7 @@ import traceback
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from .field_of_view import cut_description
 from .io import InputError
 
 log = logging.getLogger(__name__)
@@ -142,19 +143,9 @@ def summary_row(case: BatchCase, out: Path, summary: dict | None, status: str, e
                    strain_zz_mean=strain["zz"]["mean"], J_mean=strain["J"]["mean"],
                    volume_ratio=summary["masks"]["volume_ratio"],
                    ee_inside_ei_fraction=summary["masks"].get("ee_inside_ei_fraction"),
-                   field_of_view_cut=field_of_view_cut(summary), fine=summary["options"]["fine"],
+                   field_of_view_cut=cut_description(summary), fine=summary["options"]["fine"],
                    ei_offset_suggested_HU=summary["loads"]["fine_info"].get("ei_offset_suggested_HU"))
     return row
-
-
-def field_of_view_cut(summary: dict) -> str | None:
-    """The lungs a field of view cuts and where, e.g. "EI: inferior" ("" when none; None for a
-    summary from before issue 31, which did not look)."""
-    views = summary.get("field_of_view")
-    if views is None:
-        return None
-    return "; ".join(f"{name.upper()}: " + ", ".join(face["direction"] for face in views[name]["faces"])
-                     for name in ("ee", "ei") if views[name]["cut"])
 
 
 def case_inputs(case: BatchCase):

@@ -19,6 +19,7 @@ from .arguments import (
     add_run_options,
     options_from_args,
 )
+from .field_of_view import cut_description
 from .io import InputError
 from .runner import CaseInputs, ProgressBar
 
@@ -61,15 +62,13 @@ def print_summary(summary: dict) -> None:
     mesh, err, t = summary["mesh"], summary["surface_error"], summary["timings_s"]
     print(f"mesh: {mesh['nodes']} nodes, {mesh['tets']} tets, min dihedral {mesh['min_dihedral_deg']:.1f} deg, "
           f"{mesh['inverted_elements']} inverted after the fit")
-    views = summary.get("field_of_view", {})
-    cut = {name.upper(): ", ".join(face["direction"] for face in views[name]["faces"])
-           for name in ("ee", "ei") if views.get(name, {}).get("cut")}
+    cut = cut_description(summary)
     print(f"surface error{' (real surface)' if cut else ''}: Hausdorff {err['hausdorff_mm']:.2f} mm "
           f"({err['hausdorff_percent']:.2f} % of {err['characteristic_length_mm']:.1f} mm), "
           f"HD95 {err['hd95_mm']:.2f} mm, mean {err['mean_mm']:.2f} mm")
     if cut:  # a lung touches its grid's border: the headline leaves the cut out, here is the whole
         whole = err["whole_surface"]
-        print(f"field of view: cut ({'; '.join(f'{name}: {faces}' for name, faces in cut.items())}); whole surface "
+        print(f"field of view: cut ({cut}); whole surface "
               f"with the cut: Hausdorff {whole['hausdorff_mm']:.2f} mm ({whole['hausdorff_percent']:.2f} %), "
               f"mean {whole['mean_mm']:.2f} mm")
     s = summary["strain"]

@@ -143,8 +143,8 @@ def surface_errors(
     if not (pred_kept.any() and true_kept.any()):
         raise InputError("no real lung surface is left to compare: the field of view cuts away all of the "
                          "predicted or of the EI surface")
-    node_pred, _ = cKDTree(true_points).query(pred_points)  # node-set distances, both ways
-    node_true, _ = cKDTree(pred_points).query(true_points)
+    node_pred = directed_distances(pred_points, true_points)  # node-set distances, both ways
+    node_true = directed_distances(true_points, pred_points)
     pred_to_true = point_to_surface_distance(pred_points, true_points, true_triangles)
     if pred_triangles is not None:
         true_to_pred = point_to_surface_distance(true_points, pred_points, pred_triangles)

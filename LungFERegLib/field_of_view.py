@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import ImageGeometry
 from .io import InputError
+from .mesh import facet_normals
 
 log = logging.getLogger(__name__)
 
@@ -185,11 +186,6 @@ def backward_kept(vertex_matchable: np.ndarray, nearest_node: np.ndarray, matcha
     return vertex_matchable & matchable[nearest_node]
 
 
-def _triangle_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    p = np.asarray(points, dtype=float)[np.asarray(triangles)]
-    return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-
-
 def cut_triangles(view: FieldOfView, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """(t,) bool: the triangles (t, 3) of a surface (points (p, 3) LPS mm) whose centroid lies
     outside the view, i.e. on the cap (or its rounded rim) that closes the lung at the cut."""
@@ -202,7 +198,7 @@ def cut_record(view: FieldOfView, points: np.ndarray, triangles: np.ndarray) -> 
     the surface (points (p, 3) LPS mm, triangles (t, 3)) outside the view next to it,
     ``cut_area_mm2``), and over the whole surface ``surface_area_mm2``, ``cut_area_mm2`` and
     ``cut_fraction`` (a triangle next to two faces counts once)."""
-    areas = _triangle_areas(points, triangles)
+    _, areas = facet_normals(np.asarray(points, dtype=float), np.asarray(triangles))
     centroids = np.asarray(points, dtype=float)[np.asarray(triangles)].mean(axis=1)
     beyond = view.beyond_mm(centroids) > -np.asarray(view.margins_mm)  # (t, f)
     total, cut = float(areas.sum()), float(areas[beyond.any(axis=1)].sum())
@@ -210,6 +206,17 @@ def cut_record(view: FieldOfView, points: np.ndarray, triangles: np.ndarray) -> 
              for f, (face, margin) in enumerate(zip(view.faces, view.margins_mm))]
     return {"cut": view.cut, "faces": faces, "surface_area_mm2": total, "cut_area_mm2": cut,
             "cut_fraction": cut / total if total > 0 else 0.0}
+
+
+def cut_description(summary: dict) -> str | None:
+    """The lungs a field of view cuts and where, from a run's ``summary.json``, e.g. "EI: inferior"
+    or "EE: superior; EI: inferior, left" ("" when none; None for a summary from before issue 31,
+    which did not look)."""
+    views = summary.get("field_of_view")
+    if views is None:
+        return None
+    return "; ".join(f"{name.upper()}: " + ", ".join(face["direction"] for face in views[name]["faces"])
+                     for name in ("ee", "ei") if views[name]["cut"])
 
 
 def warn_if_cut(what: str, record: dict) -> None:

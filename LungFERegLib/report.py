@@ -50,6 +50,7 @@ from typing import Callable, Union
 
 import numpy as np
 
+from .field_of_view import cut_description
 from .io import atomic_file
 from .regions import REGION_NAMES
 
@@ -448,8 +449,7 @@ def _histograms(axes, result) -> None:
     real = getattr(result, "surface_node_real", None)
     distance = result.surface_distance_mm if real is None else result.surface_distance_mm[real]
     err = result.summary["surface_error"]
-    views = result.summary.get("field_of_view", {})
-    cut = ", real surface" if any(views.get(name, {}).get("cut") for name in ("ee", "ei")) else ""
+    cut = ", real surface" if cut_description(result.summary) else ""
     counts, edges = np.histogram(distance, bins=80)
     axes[2].stairs(100.0 * counts / max(distance.size, 1), edges, fill=True, color="tab:red", alpha=0.8)
     axes[2].axvline(err["hd95_mm"], color="black", lw=1.2, ls="--", label=f"HD95 {err['hd95_mm']:.2f} mm")

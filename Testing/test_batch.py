@@ -19,6 +19,7 @@ import pytest
 
 from LungFERegLib import arguments, batch, cli, runner
 from LungFERegLib.fem import pardiso
+from LungFERegLib.field_of_view import cut_description
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError, write_image
 
@@ -258,8 +259,8 @@ def test_summary_row_carries_the_fine_step_and_the_suggested_hu_offset(tmp_path)
     assert row["field_of_view_cut"] is None  # a summary without field_of_view (before issue 31)
     cut = {"ee": {"cut": False, "faces": []},
            "ei": {"cut": True, "faces": [{"direction": "inferior"}, {"direction": "left"}]}}
-    assert batch.field_of_view_cut({**summary, "field_of_view": cut}) == "EI: inferior, left"
-    assert batch.field_of_view_cut({"field_of_view": {**cut, "ei": cut["ee"]}}) == ""
+    assert cut_description({**summary, "field_of_view": cut}) == "EI: inferior, left"
+    assert cut_description({"field_of_view": {**cut, "ei": cut["ee"]}}) == ""
     assert row["fine"] == "image" and row["ei_offset_suggested_HU"] == -17.5
     summary["options"]["fine"], summary["loads"]["fine_info"] = "pressure-field", {}
     row = batch.summary_row(case, tmp_path / "s1", summary, batch.STATUS_OK, "", 1.0)
