@@ -196,9 +196,12 @@ class GriddedCellFields(Mapping):
         return self._fields[name][self.tet_of_voxel].astype(self.dtype, copy=False)
 
     def __getitem__(self, name: str) -> np.ndarray:
-        values = self.inside_values(name)
-        grid = np.zeros(self.shape + values.shape[1:], dtype=self.dtype)
-        grid.reshape((-1,) + values.shape[1:])[self.flat] = values
+        return self._scattered(self.inside_values(name), self.flat, self.shape)
+
+    def _scattered(self, values: np.ndarray, flat: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        """values (v[, c]) placed at the flat indices ``flat`` of a zero array of ``shape`` (+ c)."""
+        grid = np.zeros(tuple(shape) + values.shape[1:], dtype=self.dtype)
+        grid.reshape((-1,) + values.shape[1:])[flat] = values
         return grid
 
     def plane(self, axis: int, index: int, names: Iterable[str]) -> dict[str, np.ndarray]:
@@ -212,13 +215,8 @@ class GriddedCellFields(Mapping):
         plane_shape = (self.shape[rest[0]], self.shape[rest[1]])
         plane_flat = np.ravel_multi_index((coordinates[rest[0]], coordinates[rest[1]]), plane_shape)
         tets = self.tet_of_voxel[on]
-        planes = {}
-        for name in names:
-            values = self._fields[name][tets].astype(self.dtype, copy=False)
-            grid = np.zeros(plane_shape + values.shape[1:], dtype=self.dtype)
-            grid.reshape((-1,) + values.shape[1:])[plane_flat] = values
-            planes[name] = grid
-        return planes
+        return {name: self._scattered(self._fields[name][tets].astype(self.dtype, copy=False), plane_flat, plane_shape)
+                for name in names}
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._fields)
