@@ -62,6 +62,7 @@ from LungFERegLib.accuracy import pearson_r  # noqa: E402
 from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry  # noqa: E402
 from LungFERegLib.io import read_image, read_mask, write_image  # noqa: E402
 from LungFERegLib.registration_fields import field_strain, read_displacement_field  # noqa: E402
+from LungFERegLib.strain import strain_measures  # noqa: E402
 
 POPI = REPO.parent / "shared" / "data" / "popi"
 COMPONENTS = (*TENSOR_COMPONENTS, "J")
@@ -185,14 +186,20 @@ def inverse_points(x: np.ndarray, displacement: Callable[[np.ndarray], np.ndarra
     return X
 
 
-def jacobian_at(x: np.ndarray, displacement: Callable[[np.ndarray], np.ndarray], h: float = 0.25) -> np.ndarray:
-    """det(I + grad u) at LPS points (n, 3), by central differences of step h mm."""
+def map_gradient(x: np.ndarray, displacement: Callable[[np.ndarray], np.ndarray], h: float = 0.25) -> np.ndarray:
+    """grad u (n, 3, 3), [component, LPS axis], of a map at LPS points x (n, 3), by central
+    differences of step h mm (exact to O(h^2))."""
     grad = np.empty((len(x), 3, 3))
     for axis in range(3):
         e = np.zeros(3)
         e[axis] = h
         grad[:, :, axis] = (displacement(x + e) - displacement(x - e)) / (2 * h)
-    return np.linalg.det(grad + np.eye(3))
+    return grad
+
+
+def jacobian_at(x: np.ndarray, displacement: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """det(I + grad u) at LPS points (n, 3) (``map_gradient``)."""
+    return np.linalg.det(map_gradient(x, displacement) + np.eye(3))
 
 
 def _sample(volume: np.ndarray, geometry: ImageGeometry, points: np.ndarray, outside: float | None) -> np.ndarray:
@@ -259,23 +266,12 @@ def make_ei_scan(ct: np.ndarray, mask: np.ndarray, geometry: ImageGeometry, brea
     return ei_ct, ei_mask, g
 
 
-def truth_at(points: np.ndarray, breathing: BreathingMap, box: LungBox, h: float = 0.25) -> tuple[np.ndarray, dict]:
-    """The true u (n, 3) LPS mm and its small strain (the six tensor components) and J at LPS
-    points (n, 3), from the map itself (central differences of step h mm, exact to O(h^2))."""
+def truth_at(points: np.ndarray, breathing: BreathingMap, box: LungBox) -> tuple[np.ndarray, dict]:
+    """The true u (n, 3) LPS mm and its strain measures (``strain.strain_measures``: the small
+    strain's components, J, principal strains) at LPS points (n, 3), from the map itself
+    (``map_gradient``)."""
     u = lambda p: breathing.displacement(p, box)  # noqa: E731
-    grad = np.empty((len(points), 3, 3))
-    for axis in range(3):
-        e = np.zeros(3)
-        e[axis] = h
-        grad[:, :, axis] = (u(points + e) - u(points - e)) / (2 * h)
-    return u(points), _strain_of_gradient(grad)
-
-
-def _strain_of_gradient(grad: np.ndarray) -> dict:
-    eps = 0.5 * (grad + np.swapaxes(grad, 1, 2))
-    out = {c: eps[:, "xyz".index(c[0]), "xyz".index(c[1])] for c in TENSOR_COMPONENTS}
-    out["J"] = np.linalg.det(grad + np.eye(3))
-    return out
+    return u(points), strain_measures(map_gradient(points, u))
 
 
 def field_at_voxels(u: np.ndarray, geometry: ImageGeometry, mask: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -327,14 +323,20 @@ def versus_truth(strain: dict, truth: dict, keep: np.ndarray) -> dict:
                 "rms": float(np.sqrt(np.mean((strain[c][keep] - truth[c][keep]) ** 2)))} for c in COMPONENTS}
 
 
-def surface_error(u: np.ndarray, ee_mask: np.ndarray, ee: ImageGeometry, ei_mask: np.ndarray, ei: ImageGeometry,
-                  height_mm: float) -> dict:
-    """Hausdorff (% of the EE lung height) of the EE lung surface moved by ``u`` (k, j, i, 3) against
-    the EI mask's surface: over the whole, and over the real surface (EI surface points within
-    1.5 slices of its grid's border and predicted points beyond it left out)."""
+def lung_surfaces(ee_mask: np.ndarray, ee: ImageGeometry, ei_mask: np.ndarray, ei: ImageGeometry) -> tuple:
+    """The EE mask's surface points (LPS mm) and the EI mask's points and triangles that every
+    method's surface error is measured with (``surfaces.mask_surface``, twice the EE voxel)."""
     size = min(ee.spacing) * 2
     ee_points, _ = surfaces.mask_surface(ee_mask, ee, size_mm=size)
-    ei_points, ei_triangles = surfaces.mask_surface(ei_mask, ei, size_mm=size)
+    return (ee_points, *surfaces.mask_surface(ei_mask, ei, size_mm=size))
+
+
+def surface_error(u: np.ndarray, ee: ImageGeometry, ee_points: np.ndarray, ei_points: np.ndarray,
+                  ei_triangles: np.ndarray, ei: ImageGeometry, height_mm: float) -> dict:
+    """Hausdorff (% of the EE lung height) of the EE lung surface (``lung_surfaces``) moved by ``u``
+    (k, j, i, 3) on the EE grid against the EI mask's surface (on the grid ``ei``): over the whole,
+    and over the real surface (EI surface points within 1.5 slices of its grid's border and
+    predicted points beyond it left out)."""
     moved = ee_points + np.stack([_sample(u[..., a], ee, ee_points, None) for a in range(3)], -1)
 
     def inside(points, margin):
@@ -375,7 +377,7 @@ class Truth:
     mask: np.ndarray  # (k, j, i) EE lung
     u: np.ndarray  # (n, 3) LPS mm
     strain: dict  # name -> (n,)
-    ei_mask: np.ndarray
+    surfaces: tuple  # ``lung_surfaces``: EE points, EI points and triangles
     ei_geometry: ImageGeometry
     height_mm: float
 
@@ -392,7 +394,7 @@ def score(u_grid: np.ndarray, geometry: ImageGeometry, truth: Truth, covered: np
             "rms_J": float(np.sqrt(np.mean((strain["J"][keep] - truth.strain["J"][keep]) ** 2))),
             "displacement_rms_mm": float(np.sqrt(np.mean(np.sum((u[keep] - truth.u[keep]) ** 2, -1)))),
             "scored_fraction": float(keep.mean()),
-            "surface": surface_error(u_grid, truth.mask, geometry, truth.ei_mask, truth.ei_geometry, truth.height_mm)}
+            "surface": surface_error(u_grid, geometry, *truth.surfaces, truth.ei_geometry, truth.height_mm)}
 
 
 def run_lungfereg(paths: dict, out: Path, logs: Path, *extra: str) -> tuple[dict, dict]:
@@ -454,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         paths = write_pair(folder / "pair", ct, mask, g, breathing, box, args.seed + n)
         ei_mask, g_ei = read_mask(paths["ei_mask"])
         u_true, strain_true = truth_at(g.index_to_lps(np.argwhere(mask)[:, ::-1].astype(float)), breathing, box)
-        truth = Truth(mask, u_true, strain_true, ei_mask, g_ei, box.height)
+        truth = Truth(mask, u_true, strain_true, lung_surfaces(mask, g, ei_mask, g_ei), g_ei, box.height)
         logs = folder / "logs"
         logs.mkdir(exist_ok=True)
         row = {"map": name, "benchmark_command": machine_info.report_lines("real_ct.py")[0].split("`")[1],
