@@ -262,9 +262,10 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
     """The fit term (``fit.terms.LinearResiduals``) of the used landmarks: each pulls the
     displacement of its neighbourhood toward Y_l - X_l with stiffness_mn_per_mm times its weight
     (per axis). radius_mm 0: the displacement interpolated at X_l itself; R > 0: the Gaussian-
-    weighted mean displacement (weights exp(-d^2 / 2R^2)) of the nodes of its lung within 2 R of X_l
-    (a sample of them for hundreds of landmarks: ``_thinned_neighbourhoods``), so that a landmark
-    says how the tissue around it moves, not only the point."""
+    weighted mean displacement (weights exp(-d^2 / 2R^2)) of the nodes of its lung within 2 R of X_l,
+    so that a landmark says how the tissue around it moves, not only the point. Its Hessian couples
+    every pair of a neighbourhood's dofs (30 landmarks on the COPD meshes: 57-98 M entries), so the
+    solvers take it as a ``fem.LowRank``, never formed."""
     from .fit.terms import node_mean_targets, point_targets
 
     used = placed.used
@@ -280,12 +281,11 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
     lung = node_components(mesh.n_nodes, mesh.tets)[1]
     centre_lung = lung[mesh.tets[placed.tets[used], 0]]
     near = [np.asarray(n, dtype=np.int64) for n in cKDTree(mesh.points).query_ball_point(centres, 2.0 * radius_mm)]
-    kept = _thinned_neighbourhoods(mesh.points, centres, near, radius_mm)
-    rows = np.repeat(np.arange(len(centres)), [len(n) for n in kept])
-    nodes = np.concatenate(kept)
+    rows = np.repeat(np.arange(len(centres)), [len(n) for n in near])
+    nodes = np.concatenate(near)
     same = lung[nodes] == centre_lung[rows]  # one lung's tissue only
     rows, nodes = rows[same], nodes[same]
-    if np.any(np.bincount(rows, minlength=len(centres)) == 0):  # a sample missed a small lung: its nearest node
+    if np.any(np.bincount(rows, minlength=len(centres)) == 0):  # no node of its lung within 2R: its tet's node
         lonely = np.flatnonzero(np.bincount(rows, minlength=len(centres)) == 0)
         rows = np.concatenate([rows, lonely])
         nodes = np.concatenate([nodes, mesh.tets[placed.tets[used][lonely], 0]])
@@ -293,27 +293,6 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
     kernel /= np.bincount(rows, kernel, minlength=len(centres))[rows]
     node_weights = sp.csr_matrix((kernel, (rows, nodes)), shape=(len(centres), mesh.n_nodes))
     return node_mean_targets("landmarks", node_weights, placed.pairs.motion_mm[used], weights)
-
-
-#: the most nonzeros (about 12 bytes each: 1.2 GB) the landmark term may add to a Newton matrix:
-#: each landmark couples every pair of its neighbourhood's 3 k dofs, (3 k)^2 entries
-LANDMARK_MATRIX_ENTRIES = 100_000_000
-
-
-def _thinned_neighbourhoods(points: np.ndarray, centres: np.ndarray, near: list[np.ndarray],
-                            radius_mm: float) -> list[np.ndarray]:
-    """The nodes (indices into points (n, 3) LPS mm) each landmark's mean is taken over: all its
-    nodes within 2R (``near``) while the term's Newton matrix stays within
-    ``LANDMARK_MATRIX_ENTRIES`` (30 landmarks on the COPD lungs' 3.3 mm meshes: 450-590 nodes each,
-    57-98 M entries), else a sample of one node per cube of side R/2, R/1.4, R, 1.4 R ... around each
-    landmark, the finest that fits (hundreds of landmarks)."""
-    from .fit.pressure_field import grid_subsample
-
-    kept, spacing = near, radius_mm / 2.0
-    while sum((3 * len(n)) ** 2 for n in kept) > LANDMARK_MATRIX_ENTRIES and spacing < 8.0 * radius_mm:
-        kept = [n[grid_subsample(points[n] - c, spacing)] if len(n) else n for n, c in zip(near, centres)]
-        spacing *= np.sqrt(2.0)
-    return kept
 
 
 def landmark_residuals(mesh: TetMesh, placed: PlacedLandmarks, displacement: np.ndarray) -> dict:

@@ -60,7 +60,7 @@ def test_linear_residuals_energy_gradient_hessian_and_rows_agree(inflated):
     numeric = (term.energy(u + h * direction) - term.energy(u - h * direction)) / (2 * h)
     assert term.gradient(u) @ direction.ravel() == pytest.approx(numeric, rel=1e-8)
     change = term.gradient(u + direction) - term.gradient(u)
-    np.testing.assert_allclose(term.hessian() @ direction.ravel(), change, atol=1e-10 * np.abs(change).max())
+    np.testing.assert_allclose(term.hessian().matrix() @ direction.ravel(), change, atol=1e-10 * np.abs(change).max())
     # the interpolated displacement is sum_a N_a u_a: a constant field moves every point by itself
     shift = np.array([1.0, -2.0, 0.5])
     np.testing.assert_allclose(term.residuals(np.broadcast_to(shift, u.shape)).reshape(-1, 3),
@@ -97,7 +97,7 @@ def test_every_step_takes_the_problems_further_terms(inflated, step):
 
 def test_image_regularisers_gradient_and_matrix_agree_with_their_objective(inflated):
     """The image step's objective besides the image term (elastic departure, gradient jumps,
-    surface springs, further terms): rhs is minus its gradient and matrix its Hessian."""
+    surface springs, further terms): rhs is minus its gradient and matrix plus low_rank its Hessian."""
     rng = np.random.default_rng(5)
     mesh = inflated.mesh
     points = mesh.points[mesh.tets[rng.choice(mesh.n_tets, 5)]].mean(axis=1)
@@ -115,7 +115,8 @@ def test_image_regularisers_gradient_and_matrix_agree_with_their_objective(infla
     assert gradient @ direction.ravel() == pytest.approx(numeric, rel=1e-6)
     change = -regularisers.rhs(np.zeros(n), u + direction, springs) - gradient
     matrix = regularisers.matrix(sp.csr_matrix((n, n)), springs)
-    np.testing.assert_allclose(matrix @ direction.ravel(), change, atol=1e-9 * np.abs(change).max())
+    np.testing.assert_allclose(matrix @ direction.ravel() + regularisers.low_rank.times(direction.ravel()), change,
+                               atol=1e-9 * np.abs(change).max())
 
 
 def test_the_coarse_fit_from_the_rest_state_is_the_coarse_fit_and_carries_its_load(inflated):

@@ -1101,3 +1101,54 @@ def test_inverted_elements_counts_tets_turned_inside_out():
     centroid = X[tet[1:]].mean(axis=0)
     u[tet[0]] = 2.0 * (centroid - X[tet[0]])
     assert 1 <= inverted_elements(mesh, u) < mesh.n_tets
+
+
+def gaussian_means(points: np.ndarray, centres: np.ndarray, radius: float) -> sp.csr_matrix:
+    """Rows (3 per centre, interleaved dofs) of the Gaussian-weighted mean displacement of the
+    nodes within 2 radius of each centre: the landmark term's factor, dense where rows overlap."""
+    d = np.linalg.norm(points[None] - centres[:, None], axis=2)
+    kernel = np.where(d < 2 * radius, np.exp(-0.5 * (d / radius) ** 2), 0.0)
+    return sp.kron(sp.csr_matrix(kernel / kernel.sum(axis=1, keepdims=True)), sp.identity(3), format="csr")
+
+
+@pytest.mark.parametrize("backend", ["superlu", "pardiso", "amg", "amg-rollers", "amg-formed"])
+def test_low_rank_term_solves_the_system_with_it_formed(mid_problem, backend, monkeypatch):
+    """A LowRank term V' W V beside K gives what the formed sum K + V' W V gives: several load
+    columns with prescribed (non-zero) fixed dofs, through every backend (AMG keeping it beside
+    or forming it), after a refactor too; AMG-CG with the updated preconditioner needs about K's
+    own iterations."""
+    if backend == "pardiso" and not pardiso.available():
+        pytest.skip("pypardiso (MKL) is not installed on this platform")
+    formed = backend == "amg-formed"
+    monkeypatch.setattr(fem.solvers, "AMG_FORMED_LOW_RANK", 1e9 if formed else 0.0)
+    mesh, K, fixed_nodes, loads = mid_problem
+    rng = np.random.default_rng(11)
+    fixed = fem.node_dofs(fixed_nodes)
+    if backend == "amg-rollers":  # nodes fixed in one direction only: AMG keeps the full size
+        local_z = (mesh.points - (-20.0, 40.0, 100.0)) @ OBLIQUE[:, 2]
+        fixed = np.concatenate([fixed, fem.node_dofs(np.isclose(local_z, local_z.max()), (0,))])
+    centres = mesh.points[rng.choice(mesh.n_nodes, 6, replace=False)]
+    factor = gaussian_means(mesh.points, centres, 0.12 * np.ptp(mesh.points, axis=0).max())
+    low_rank = fem.LowRank(factor, rng.uniform(1e2, 1e4, factor.shape[0]))  # strong pulls, far beyond K's scale
+    prescribed = np.zeros(K.shape[0])
+    prescribed[fixed] = rng.uniform(-0.1, 0.1, len(fixed))
+    kwargs = ({"method": "amg", "points": mesh.points, "rtol": 1e-10} if backend.startswith("amg")
+              else {"method": "direct", "points": mesh.points, "direct_backend": backend})
+    solver = fem.make_solver(K, fixed, low_rank=low_rank, **kwargs)
+    assert solver.low_rank_formed == formed
+    summed = K + low_rank.matrix()
+    assert (summed != 0).sum() > 3 * (K != 0).sum()  # the term is dense where the means overlap
+    for matrix in (summed, summed + sp.identity(K.shape[0]) * 0.05):
+        expected = fem.make_solver(matrix, fixed, method="direct", direct_backend="superlu").solve(
+            loads, prescribed=prescribed)
+        got = solver.solve(loads, prescribed=prescribed)
+        tolerance = 1e-7 if backend.startswith("amg") else 1e-10
+        assert np.linalg.norm(got - expected) < tolerance * np.linalg.norm(expected)
+        assert np.all(got[fixed] == prescribed[fixed][:, None])
+        solver.refactor(matrix - low_rank.matrix() + sp.identity(K.shape[0]) * 0.05)  # the next test matrix
+    if backend in ("amg", "amg-rollers"):  # the Woodbury-updated cycle (formed, AMG takes more: 26 against 16)
+        plain = fem.make_solver(K + sp.identity(K.shape[0]) * 0.05, fixed, **kwargs)
+        plain.solve(loads, prescribed=prescribed)
+        assert max(solver.last_iterations) <= max(plain.last_iterations) + 5
+    with pytest.raises(InputError, match="low-rank"):
+        fem.make_solver(K, fixed, low_rank=fem.LowRank(factor[:, :-3], low_rank.weights), **kwargs)

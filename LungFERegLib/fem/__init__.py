@@ -6,8 +6,8 @@
   determinant / inverse / cofactor, the gradient-jump (discrete H2) penalty.
 - ``elasticity``: the linear-elastic stiffness (scikit-fem), consistent traction loads, Dirichlet
   support (``check_anchored``) and the interleaved dof numbering (``node_dofs``).
-- ``solvers``: ``LinearSolver`` (condensed Dirichlet dofs; PARDISO or SuperLU factors, AMG-CG),
-  ``make_solver``, ``newton_step_solver``.
+- ``solvers``: ``LinearSolver`` (condensed Dirichlet dofs; PARDISO or SuperLU factors, AMG-CG; a
+  ``LowRank`` term beside the sparse matrix), ``make_solver``, ``newton_step_solver``.
 - ``neo_hookean``: compressible neo-Hookean energy, forces, projected tangent, Newton solver.
 - ``ordering`` (nested-dissection orders for SuperLU) and ``pardiso`` (MKL PARDISO's Cholesky).
 
@@ -23,8 +23,8 @@ from .material import (STRESS_NAMES, RegionalModuli, check_material, lame_parame
                        neo_hookean_stress, regional_moduli, subtet_barycentres)
 from .neo_hookean import (CONVEXITY_MARGIN, TetBlockPattern, neo_hookean_energy, neo_hookean_forces,
                           neo_hookean_tangent, solve_neo_hookean, tet_block_pattern)
-from .solvers import (AMG_KINDS, DIRECT_MAX_DOFS, PARDISO_DIRECT_MAX_DOFS, LinearSolver, amg_preconditioner,
-                      make_solver, newton_step_solver)
+from .solvers import (AMG_KINDS, DIRECT_MAX_DOFS, PARDISO_DIRECT_MAX_DOFS, LinearSolver, LowRank, amg_preconditioner,
+                      make_solver, newton_step_solver, stacked_low_rank)
 
 __all__ = [
     "ASSEMBLY_CHUNK", "ASSEMBLY_GROUP_TETS", "ASSEMBLY_THREADS", "assemble_stiffness", "check_anchored",
@@ -33,6 +33,6 @@ __all__ = [
     "inverse", "STRESS_NAMES", "RegionalModuli", "check_material", "lame_parameters", "linear_stress",
     "neo_hookean_stress", "regional_moduli", "subtet_barycentres", "CONVEXITY_MARGIN", "TetBlockPattern",
     "neo_hookean_energy", "neo_hookean_forces", "neo_hookean_tangent", "solve_neo_hookean", "tet_block_pattern",
-    "AMG_KINDS", "DIRECT_MAX_DOFS", "PARDISO_DIRECT_MAX_DOFS", "LinearSolver", "amg_preconditioner",
-    "make_solver", "newton_step_solver",
+    "AMG_KINDS", "DIRECT_MAX_DOFS", "PARDISO_DIRECT_MAX_DOFS", "LinearSolver", "LowRank", "amg_preconditioner",
+    "make_solver", "newton_step_solver", "stacked_low_rank",
 ]

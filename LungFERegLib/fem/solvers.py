@@ -4,6 +4,12 @@ SuperLU's LU in a nested-dissection order, ``ordering.py``) that is reused for e
 or conjugate gradients preconditioned by smoothed-aggregation AMG with the rigid-body modes as
 near-null space. Because the model is linear in the loads, build the solver once and solve one
 load pattern per column. Matrices are (3n, 3n) on interleaved dofs (``elasticity.py``).
+
+``LowRank`` is a term V' diag(w) V added to the matrix without forming it (matched points: each
+couples every dof of its neighbourhood, tens of millions of entries as a sparse matrix): the
+factor is of the sparse part alone and the solve adds the update by the Woodbury identity; AMG-CG
+runs on the sum as an operator, its preconditioner the sparse part's hierarchy corrected by the
+same identity.
 """
 
 from __future__ import annotations
@@ -11,7 +17,10 @@ from __future__ import annotations
 import logging
 import time
 
+from dataclasses import dataclass
+
 import numpy as np
+import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from threadpoolctl import threadpool_limits
@@ -37,6 +46,15 @@ DIRECT_MAX_DOFS = 10_000
 #: a single solve near this limit would be faster with AMG; the fits' many load cases are not.
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
+#: AMG-CG forms a ``LowRank`` term into its matrix when that adds at most this many times the
+#: matrix's own nonzeros (``LowRank.entries``, a bound), and else keeps it beside the matrix (the
+#: Woodbury-updated cycle: one cycle per row of the factor). COPD 1, graded mesh, 247 k dofs, 30
+#: landmarks (90 rows, 4.8 M entries against 8.7 M): formed, setup + solve 1.5 + 3.5 s; beside,
+#: 0.3 + 7.6 s. On the 3.3 mm lattice the same 30 landmarks would add 57-98 M entries to 3 M. The
+#: direct factors always keep it beside (its dense blocks fill the factor: COPD 1's lattice fit
+#: with 30 landmarks 80 -> 28 s).
+AMG_FORMED_LOW_RANK = 1.0
+
 #: The AMG-CG preconditioners of ``LinearSolver`` (``amg_preconditioner``): "smoothed" where one
 #: hierarchy serves many load cases, "plain" where it serves one solve (a Newton step).
 AMG_KINDS = ("smoothed", "plain")
@@ -45,6 +63,69 @@ AMG_KINDS = ("smoothed", "plain")
 # --------------------------------------------------------------------------------------------
 # Linear solvers
 # --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LowRank:
+    """The symmetric positive semi-definite matrix V' diag(w) V (N, N), kept as its factor V
+    (c, N) sparse and weights w (c,) > 0, for a system A + V' W V whose V' W V is dense where V's
+    rows are (a matched point's mean over the nodes around it: ``fit.terms.LinearResiduals``).
+    Units are the system's (mN/mm on displacement dofs)."""
+
+    factor: sp.csr_matrix
+    weights: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.factor.shape[0] != np.shape(self.weights)[0]:
+            raise ValueError(f"a low-rank term needs one weight per row of its factor: {self.factor.shape[0]} rows, "
+                             f"{np.shape(self.weights)[0]} weights")
+        if np.any(~(np.asarray(self.weights) > 0)):
+            raise ValueError("a low-rank term needs positive weights")
+
+    def times(self, x: np.ndarray) -> np.ndarray:
+        """V' W V x for x (N,) or (N, k)."""
+        w = self.weights if np.ndim(x) == 1 else self.weights[:, None]
+        return self.factor.T @ (w * (self.factor @ x))
+
+    def entries(self) -> int:
+        """A bound on the nonzeros of V' W V: the sum over V's rows of their nonzeros squared."""
+        return int(np.sum(np.diff(sp.csr_matrix(self.factor).indptr).astype(np.int64) ** 2))
+
+    def matrix(self) -> sp.csr_matrix:
+        """V' W V (N, N) as a sparse matrix (dense where rows overlap: for tests and small terms)."""
+        return (self.factor.T @ self.factor.multiply(self.weights[:, None])).tocsr()
+
+    def scaled(self, scale: float) -> LowRank:
+        """scale V' W V."""
+        return LowRank(self.factor, scale * np.asarray(self.weights, dtype=float))
+
+    def projected(self, basis: sp.spmatrix) -> LowRank:
+        """B' V' W V B for the unknowns dv of du = B dv (B (N, m))."""
+        return LowRank(sp.csr_matrix(self.factor @ basis), self.weights)
+
+
+def stacked_low_rank(parts) -> LowRank | None:
+    """One ``LowRank`` for the sum of several (None entries ignored); None when there is none."""
+    parts = [part for part in parts if part is not None and part.factor.shape[0]]
+    if not parts:
+        return None
+    return LowRank(sp.vstack([part.factor for part in parts], format="csr"),
+                   np.concatenate([np.asarray(part.weights, dtype=float) for part in parts]))
+
+
+class _Woodbury:
+    """(M^-1 + V' W V)^-1 r = M r - Z S^-1 V M r with Z = M V' (N, c), S = W^-1 + V Z (c, c):
+    the inverse of a sparse part (applied by ``apply``: a factor's solve, or AMG's cycle as M)
+    updated by the low-rank term (V, W), exact when M is the sparse part's inverse."""
+
+    def __init__(self, apply, factor: sp.csr_matrix, weights: np.ndarray) -> None:
+        self._apply, self._factor = apply, factor
+        self._Z = apply(factor.T.toarray()) if factor.shape[0] else np.zeros((factor.shape[1], 0))
+        capacitance = np.diag(1.0 / weights) + factor @ self._Z
+        self._capacitance = la.cho_factor(0.5 * (capacitance + capacitance.T))
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        y = self._apply(rhs)
+        return y - self._Z @ la.cho_solve(self._capacitance, self._factor @ y)
 
 def _direct_backend(requested: str, have_points: bool) -> str:
     """The factor a direct LinearSolver uses: "pardiso", "superlu-nd" or "superlu-colamd"."""
@@ -78,6 +159,10 @@ class LinearSolver:
     amg_kind: the AMG preconditioner (``amg_preconditioner``): "smoothed" (smoothed aggregation,
     for a solver that serves many load cases) or "plain" (plain aggregation in a W-cycle, a sixth
     of the setup: for a solver that serves one solve, a Newton step).
+    low_rank: a term V' W V of the system kept outside A (``LowRank``): the solver solves
+    (A + V' W V) u = rhs, by the Woodbury identity on A's factor, or AMG-CG on the sum (formed into
+    the matrix where that is cheap: ``AMG_FORMED_LOW_RANK``, ``low_rank_formed``), its coupling to
+    the prescribed dofs included; a ``refactor`` keeps it.
     Attributes: ``method`` (resolved), ``backend`` (which factor or "amg"), ``setup_seconds``,
     ``last_iterations`` (CG iterations per column of the last AMG solve, empty for direct;
     refinement steps of a single-precision solve), ``reused_analysis`` (whether the last
@@ -87,7 +172,8 @@ class LinearSolver:
     def __init__(self, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
                  points: np.ndarray | None = None, rtol: float = 1e-6, maxiter: int = 500,
                  direct_max_dofs: int | None = None, progress: Progress = None,
-                 single_precision: bool = False, direct_backend: str = "auto", amg_kind: str = "smoothed") -> None:
+                 single_precision: bool = False, direct_backend: str = "auto", amg_kind: str = "smoothed",
+                 low_rank: LowRank | None = None) -> None:
         A = sp.csr_matrix(A)
         n_dofs = A.shape[0]
         if A.shape != (n_dofs, n_dofs) or n_dofs % 3:
@@ -128,11 +214,18 @@ class LinearSolver:
         self.reused_analysis = False  # set by refactor() with PARDISO
         self._lu = None
         self._points = points
-        self._set_up(A, fixed, progress)
+        if low_rank is not None and low_rank.factor.shape[1] != n_dofs:
+            raise InputError(f"the low-rank term has {low_rank.factor.shape[1]} columns, the system {n_dofs} dofs")
+        self.low_rank = low_rank
+        #: whether the low-rank term is formed into the matrix (AMG, ``AMG_FORMED_LOW_RANK``) or kept beside it
+        self.low_rank_formed = (low_rank is not None and method == "amg"
+                                and low_rank.entries() <= AMG_FORMED_LOW_RANK * A.nnz)
+        self._set_up(self._with_formed(A), fixed, progress)
 
     def _set_up(self, A: sp.csr_matrix, fixed: np.ndarray, progress: Progress = None) -> None:
         self._A_ff = A[self.free_dofs][:, self.free_dofs].tocsr()
         self._A_fc = A[self.free_dofs][:, self.fixed_dofs].tocsr()
+        self._woodbury = None  # the low-rank update of this factor or hierarchy, made at the first solve
         start = time.perf_counter()
         if progress is not None:
             progress(0.0, f"setting up {self.backend} solver ({self.n_free} free dofs)")
@@ -157,7 +250,16 @@ class LinearSolver:
             raise InputError(f"refactor needs a ({self.n_dofs}, {self.n_dofs}) matrix, got {A.shape}")
         fixed = np.zeros(self.n_dofs, dtype=bool)
         fixed[self.fixed_dofs] = True
-        self._set_up(A, fixed)
+        self._set_up(self._with_formed(A), fixed)
+
+    def _with_formed(self, A: sp.csr_matrix) -> sp.csr_matrix:
+        """A, plus the low-rank term where it is formed into the matrix."""
+        return (A + self.low_rank.matrix()).tocsr() if self.low_rank_formed else A
+
+    @property
+    def _beside(self) -> bool:
+        """Whether a low-rank term is kept beside the matrix (Woodbury) rather than formed into it."""
+        return self.low_rank is not None and not self.low_rank_formed
 
     def _setup_one_thread(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray | None) -> None:
         """SuperLU or AMG setup with one BLAS thread (faster for their many small dense blocks)."""
@@ -215,12 +317,25 @@ class LinearSolver:
             P = np.broadcast_to(P.reshape(self.n_dofs, -1), (self.n_dofs, k))
             U[self.fixed_dofs] = P[self.fixed_dofs]
         b = R[self.free_dofs] - self._A_fc @ U[self.fixed_dofs]
+        if self._beside and prescribed is not None:  # the term's coupling to the prescribed dofs
+            b -= self.low_rank.times(U)[self.free_dofs]
         if self.backend == "pardiso":
-            U[self.free_dofs] = self._solve_direct(b)
+            U[self.free_dofs] = self._solve_free(b)
         else:
             with threadpool_limits(limits=1):
-                U[self.free_dofs] = self._solve_direct(b) if self.method == "direct" else self._solve_amg(b)
+                U[self.free_dofs] = self._solve_free(b)
         return U[:, 0] if single else U
+
+    def _solve_free(self, b: np.ndarray) -> np.ndarray:
+        """The free dofs' solution of (A_ff + the low-rank term's free part) x = b (n_free, k)."""
+        if self.method == "amg":
+            return self._solve_amg(b)
+        if not self._beside:
+            return self._solve_direct(b)
+        if self._woodbury is None:
+            self._woodbury = _Woodbury(self._solve_direct, self.low_rank.factor[:, self.free_dofs].tocsr(),
+                                       self.low_rank.weights)
+        return self._woodbury.solve(b)
 
     def _solve_direct(self, b: np.ndarray) -> np.ndarray:
         x = self._lu.solve(b)
@@ -258,9 +373,10 @@ class LinearSolver:
             def count(_x: np.ndarray) -> None:
                 iterations[0] += 1
 
-            x, info = spla.cg(self._amg_system, rhs, rtol=self.rtol, atol=0.0, maxiter=self.maxiter,
-                              M=self._preconditioner, callback=count)
-            rel = np.linalg.norm(self._amg_system @ x - rhs) / norm_b
+            system, preconditioner = self._amg_operators()
+            x, info = spla.cg(system, rhs, rtol=self.rtol, atol=0.0, maxiter=self.maxiter,
+                              M=preconditioner, callback=count)
+            rel = np.linalg.norm(system @ x - rhs) / norm_b
             self.last_iterations.append(iterations[0])
             if info != 0 or not np.isfinite(rel) or rel > 10 * self.rtol:
                 raise RuntimeError(f"AMG-CG did not converge: {iterations[0]} iterations, relative residual "
@@ -269,6 +385,34 @@ class LinearSolver:
             out[:, col] = x[self.free_dofs] if self._padded else x
         logger.debug("AMG-CG iterations %s", self.last_iterations)
         return out
+
+
+    def _amg_operators(self) -> tuple:
+        """AMG-CG's system and preconditioner: the sparse matrix and its hierarchy's cycle, or with
+        a low-rank term their sum as an operator and the cycle updated by the Woodbury identity
+        (c cycles once per hierarchy, then CG takes about the sparse part's iterations)."""
+        if not self._beside:
+            return self._amg_system, self._preconditioner
+        if self._woodbury is None:
+            factor = self.low_rank.factor.tocsc()
+            if self._padded:  # full size: the fixed dofs' columns left out
+                keep = np.zeros(self.n_dofs, dtype=bool)
+                keep[self.free_dofs] = True
+                factor = (factor @ sp.diags(keep.astype(float))).tocsr()
+            else:
+                factor = factor[:, self.free_dofs].tocsr()
+            cycle = self._preconditioner
+
+            def apply(x: np.ndarray) -> np.ndarray:
+                return cycle @ x if x.ndim == 1 else np.column_stack([cycle @ column for column in x.T])
+
+            self._woodbury = (factor, _Woodbury(apply, factor, self.low_rank.weights))
+        factor, woodbury = self._woodbury
+        weights, size = self.low_rank.weights, self._amg_system.shape[0]
+        matrix = self._amg_system
+        system = spla.LinearOperator((size, size), dtype=float,
+                                     matvec=lambda x: matrix @ x + factor.T @ (weights * (factor @ x)))
+        return system, spla.LinearOperator((size, size), dtype=float, matvec=woodbury.solve)
 
 
 def _checked_amg_kind(kind: str) -> str:
@@ -316,19 +460,20 @@ def make_solver(A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
     ``DIRECT_MAX_DOFS`` with SuperLU, AMG-CG above), "direct" or "amg".
     points (n, 3) LPS mm are needed for AMG (rigid-body modes) and for "auto" to choose AMG.
     Extra keyword arguments (rtol, maxiter, direct_max_dofs, progress, single_precision,
-    direct_backend, amg_kind) go to ``LinearSolver``.
+    direct_backend, amg_kind, low_rank) go to ``LinearSolver``.
     """
     return LinearSolver(A, fixed_dofs, method=method, points=points, **kwargs)
 
 
 def newton_step_solver(solver: LinearSolver | None, A: sp.spmatrix, fixed_dofs: np.ndarray, method: str = "auto",
-                       points: np.ndarray | None = None) -> LinearSolver:
+                       points: np.ndarray | None = None, low_rank: LowRank | None = None) -> LinearSolver:
     """The solver for a Newton step's matrix A (3n, 3n), given the last step's solver (None at the
     first step; same mesh, so the same sparsity, and the same fixed dofs). PARDISO refactors A in
     the symbolic analysis it kept; the other backends are set up anew, AMG with plain aggregation
     (``amg_preconditioner``: its hierarchy serves one solve). points (n, 3) LPS mm: AMG's
-    rigid-body modes."""
+    rigid-body modes. low_rank: a term of the system kept outside A (``LowRank``), the same at every
+    step."""
     if solver is not None and solver.backend == "pardiso":
         solver.refactor(A)
         return solver
-    return make_solver(A, fixed_dofs, method=method, points=points, amg_kind="plain")
+    return make_solver(A, fixed_dofs, method=method, points=points, amg_kind="plain", low_rank=low_rank)

@@ -18,8 +18,8 @@ from .problem import FitProblem, FitResult
 from .terms import (
     _closest_on_planes,
     extra_gradient,
+    extra_low_rank,
     surface_plane_rms,
-    with_extra_hessians,
 )
 
 
@@ -55,8 +55,8 @@ def fine_displacement(problem: FitProblem, previous: FitResult,
     smoothing_mm = 2.0 * problem.mesh_size_mm if options.smoothing_mm is None else options.smoothing_mm
     boundary = np.unique(regions.facets)
     dofs = (3 * boundary[:, None] + np.arange(3)).ravel()
-    solver = make_solver(with_extra_hessians(problem.stiffness, problem.terms), dofs, method=problem.solver_method,
-                         points=mesh.points)
+    solver = make_solver(problem.stiffness, dofs, method=problem.solver_method, points=mesh.points,
+                         low_rank=extra_low_rank(problem.terms))
     pull = -extra_gradient(problem.terms, np.zeros((mesh.n_nodes, 3))) + np.zeros(3 * mesh.n_nodes)
     node_lung = node_components(mesh.n_nodes, mesh.tets)[1]
     tree = target.tree

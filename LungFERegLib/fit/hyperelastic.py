@@ -45,9 +45,9 @@ from .terms import (
     _sum_by_node,
     extra_energy,
     extra_gradient,
+    extra_low_rank,
     spring_planes,
     surface_plane_rms,
-    with_extra_hessians,
 )
 
 log = logging.getLogger(__name__)
@@ -117,12 +117,17 @@ class _Energy:
 
     def hessian(self, F_inv: np.ndarray, ln_J: np.ndarray, planes: SpringPlanes, pattern) -> sp.csr_matrix:
         """The projected Newton matrix (3n, 3n) mN/mm: each element's tangent cut to its positive
-        semi-definite part, plus the springs', tethers' and terms' Hessians."""
+        semi-definite part, plus the springs' and tethers' Hessians; the terms' (``low_rank``) stay
+        beside it for the solver."""
         n = self.mesh.n_nodes
-        tangent = (neo_hookean_tangent(self.mesh, self.gradients, F_inv, ln_J, self.lam, self.mu, project=True,
-                                       pattern=pattern)
-                   + planes.hessian(n) + self.tethers.hessian(n))
-        return with_extra_hessians(tangent, self.terms)
+        return (neo_hookean_tangent(self.mesh, self.gradients, F_inv, ln_J, self.lam, self.mu, project=True,
+                                    pattern=pattern)
+                + planes.hessian(n) + self.tethers.hessian(n))
+
+    @property
+    def low_rank(self):
+        """The terms' Hessian (``fem.LowRank``, constant: the terms are quadratic), or None."""
+        return extra_low_rank(self.terms)
 
 
 @dataclass(frozen=True)
@@ -269,6 +274,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
         energy = replace(energy, load=load, tethers=tethers)
     springs = _Springs(surf, target, tree, stiffness, anchored, spacing, options.far_power, options.line_of_sight)
     fixed_dofs = node_dofs(anchored)
+    low_rank = energy.low_rank
     steps: list[float] = []
     energies: list[float] = []
     rule = _LeastEnergy(options.tolerance, options.patience)
@@ -286,7 +292,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
         F_inv, ln_J = inverse(F), np.log(determinant(F))
         gradient = energy.gradient(u, F, F_inv, ln_J, planes)
         solver = newton_step_solver(solver, energy.hessian(F_inv, ln_J, planes, pattern), fixed_dofs,
-                                    method=problem.solver_method, points=mesh.points)
+                                    method=problem.solver_method, points=mesh.points, low_rank=low_rank)
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
         step = _line_search(energy, u, du, planes, current)
         u = u + step * du

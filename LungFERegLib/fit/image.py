@@ -67,7 +67,7 @@ from .image_mismatch import (
     warn_about_calibration,
 )
 from .problem import FitProblem, FitResult, ImagePair, inverted_elements
-from .terms import surface_plane_rms, surface_spring_system
+from .terms import extra_low_rank, surface_plane_rms, surface_spring_system
 
 log = logging.getLogger(__name__)
 
@@ -241,18 +241,23 @@ class _Regularisers:
         return rhs - self.term_scale * sum(term.gradient(u) for term in self.terms) if self.terms else rhs
 
     def matrix(self, image_matrix: sp.spmatrix, springs: tuple) -> sp.csr_matrix:
-        """The Gauss-Newton matrix (3n, 3n), given the image term's."""
-        system = image_matrix + self.elastic_weight * self.stiffness + self.jumps + self.surface_weight * springs[0]
-        if self.terms:
-            system = system + self.term_scale * sum(term.hessian() for term in self.terms)
-        return system.tocsr()
+        """The Gauss-Newton matrix (3n, 3n), given the image term's, without the further terms'
+        part (``low_rank``)."""
+        return (image_matrix + self.elastic_weight * self.stiffness + self.jumps
+                + self.surface_weight * springs[0]).tocsr()
+
+    @property
+    def low_rank(self):
+        """The further terms' part of the Gauss-Newton matrix (``fem.LowRank``), or None."""
+        return extra_low_rank(self.terms, self.term_scale)
 
 
 def _level_solver(system: sp.csr_matrix, basis: sp.csr_matrix | None, controls: np.ndarray | None,
-                  nodal_solver, fixed_dofs: np.ndarray, method: str, points: np.ndarray):
-    """The solver of one level's frozen Gauss-Newton matrix (3n, 3n): projected onto the control
-    points du = B dv (always a direct factor), or on the nodes, reusing the last nodal level's
-    factor (same sparsity: PARDISO keeps its symbolic analysis). Returns (level solver, nodal solver)."""
+                  nodal_solver, fixed_dofs: np.ndarray, method: str, points: np.ndarray, low_rank=None):
+    """The solver of one level's frozen Gauss-Newton matrix (3n, 3n) plus low_rank (the further
+    terms', ``fem.LowRank`` or None): projected onto the control points du = B dv (always a direct
+    factor), or on the nodes, reusing the last nodal level's factor (same sparsity: PARDISO keeps
+    its symbolic analysis). Returns (level solver, nodal solver)."""
     if basis is not None:  # the level's unknowns: control points
         projected = (basis.T @ system @ basis).tocsr()
         # control-point combinations that move no node (sparsely filled boundary cells) are singular
@@ -260,10 +265,12 @@ def _level_solver(system: sp.csr_matrix, basis: sp.csr_matrix | None, controls: 
         # ill-conditioned for AMG-CG (hundreds of iterations), and it has 1/20 of the unknowns: always
         # a direct factor.
         projected = projected + sp.identity(projected.shape[0]) * (1e-9 * projected.diagonal().mean())
-        reduced = make_solver(projected.tocsr(), np.zeros(0, dtype=int), method="direct", points=controls)
+        reduced = make_solver(projected.tocsr(), np.zeros(0, dtype=int), method="direct", points=controls,
+                              low_rank=None if low_rank is None else low_rank.projected(basis))
         return _ProjectedSolver(reduced, basis), nodal_solver
     if nodal_solver is None:
-        nodal_solver = make_solver(system, fixed_dofs, method=method, points=points, single_precision=True)
+        nodal_solver = make_solver(system, fixed_dofs, method=method, points=points, single_precision=True,
+                                   low_rank=low_rank)
     else:
         nodal_solver.refactor(system)
     return nodal_solver, nodal_solver
@@ -289,7 +296,7 @@ def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, pr
         if iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
             system = regularisers.matrix(g_matrix.T @ weighted, springs)
             level_solver, nodal_solver = _level_solver(system, basis, controls, nodal_solver, fixed_dofs,
-                                                       problem.solver.method, mesh.points)
+                                                       problem.solver.method, mesh.points, regularisers.low_rank)
             if fit_offset:  # the offset's row and column of the Gauss-Newton matrix, frozen likewise
                 coupling = weighted.T @ state.volume_ratio  # d r / d offset = J per voxel
                 coupled = level_solver.solve(coupling)

@@ -17,9 +17,9 @@ from ..progress import Progress
 from .problem import FitProblem, FitResult, inverted_elements
 from .terms import (
     extra_gradient,
+    extra_low_rank,
     surface_plane_rms,
     surface_spring_system,
-    with_extra_hessians,
 )
 
 log = logging.getLogger(__name__)
@@ -54,14 +54,15 @@ def fine_springs(problem: FitProblem, previous: FitResult, options: SpringsOptio
     history = [surface_plane_rms(u, surf, target, tree)]
     stiffness = (problem.mean_modulus_kpa / problem.mesh_size_mm if options.stiffness_kpa_per_mm is None
                  else options.stiffness_kpa_per_mm)
-    matrix = with_extra_hessians(problem.stiffness, problem.terms)
+    matrix, low_rank = problem.stiffness, extra_low_rank(problem.terms)
     load = previous.load - extra_gradient(problem.terms, np.zeros_like(u))  # the terms' pull at u = 0
     for update in range(options.iterations):
         trial_stiffness = stiffness
         for attempt in range(5):  # softer springs while the correspondence would fold the mesh
             penalty, pull = surface_spring_system(u, surf, target, tree, mesh.n_nodes,
                                                   spring=trial_stiffness * surf.areas)
-            solver = make_solver(matrix + penalty, fixed_dofs, method=problem.solver_method, points=mesh.points)
+            solver = make_solver(matrix + penalty, fixed_dofs, method=problem.solver_method, points=mesh.points,
+                                 low_rank=low_rank)
             trial = solver.solve(load + pull, prescribed=hilum).reshape(-1, 3)
             folded = inverted_elements(mesh, trial) > 0
             if not folded or attempt == 4:

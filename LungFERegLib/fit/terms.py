@@ -18,7 +18,9 @@ Gauss-Newton contributions.
   the surface term of the image step (``surface_spring_system``).
 - ``LinearResiduals``: any term linear in the nodal displacement, r = A u - b with weights, e.g.
   matched points (landmarks) interpolated in their tets. ``FitProblem.terms`` holds such terms and
-  every step adds them to its own objective (``extra_*`` below).
+  every step adds them to its own objective (``extra_*`` below); their Hessians join the solvers
+  as a ``fem.LowRank`` (``extra_low_rank``), not as sparse matrices: a point's mean over the nodes
+  around it couples all of them, tens of millions of entries.
 - The image mismatch lives with the image step (``image_mismatch.ImageMismatch``).
 
 Positions LPS mm (n, 3); dofs interleaved per node (3n,); spring weights mN/mm, energies uJ.
@@ -32,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ..fem.solvers import LowRank, stacked_low_rank
 from ..field_of_view import backward_kept, forward_kept
 from .problem import SurfaceNodes, TargetSurface
 
@@ -243,9 +246,10 @@ class LinearResiduals:
         """d energy / d u (3n,) mN: A' W r."""
         return self.matrix.T @ (self.weights * self.residuals(displacement))
 
-    def hessian(self) -> sp.csr_matrix:
-        """d^2 energy / d u^2 (3n, 3n) mN/mm: A' W A."""
-        return (self.matrix.T @ self.matrix.multiply(self.weights[:, None])).tocsr()
+    def hessian(self) -> LowRank:
+        """d^2 energy / d u^2 (3n, 3n) mN/mm: A' W A, kept as its factors (``LowRank.matrix()``
+        forms it)."""
+        return LowRank(self.matrix, np.asarray(self.weights, dtype=float))
 
     def rows(self, base_displacement: np.ndarray, unit_displacements: np.ndarray,
              magnitudes: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -291,6 +295,7 @@ def extra_gradient(terms: tuple, displacement: np.ndarray) -> np.ndarray | float
     return sum((term.gradient(displacement) for term in terms), 0.0)
 
 
-def with_extra_hessians(matrix: sp.spmatrix, terms: tuple) -> sp.spmatrix:
-    """matrix (3n, 3n) plus the terms' Hessians (mN/mm); matrix itself without terms."""
-    return matrix + sum(term.hessian() for term in terms) if terms else matrix
+def extra_low_rank(terms: tuple, scale: float = 1.0) -> LowRank | None:
+    """The terms' Hessians (mN/mm) times scale as one ``fem.LowRank`` for the solvers; None without
+    terms."""
+    return stacked_low_rank([term.hessian().scaled(scale) for term in terms])
