@@ -1115,8 +1115,7 @@ def gaussian_means(points: np.ndarray, centres: np.ndarray, radius: float) -> sp
 def test_low_rank_term_solves_the_system_with_it_formed(mid_problem, backend, monkeypatch):
     """A LowRank term V' W V beside K gives what the formed sum K + V' W V gives: several load
     columns with prescribed (non-zero) fixed dofs, through every backend (AMG keeping it beside
-    or forming it), after a refactor too; AMG-CG with the updated preconditioner needs about K's
-    own iterations."""
+    or forming it), after a refactor too."""
     if backend == "pardiso" and not pardiso.available():
         pytest.skip("pypardiso (MKL) is not installed on this platform")
     formed = backend == "amg-formed"
@@ -1146,9 +1145,5 @@ def test_low_rank_term_solves_the_system_with_it_formed(mid_problem, backend, mo
         assert np.linalg.norm(got - expected) < tolerance * np.linalg.norm(expected)
         assert np.all(got[fixed] == prescribed[fixed][:, None])
         solver.refactor(matrix - low_rank.matrix() + sp.identity(K.shape[0]) * 0.05)  # the next test matrix
-    if backend in ("amg", "amg-rollers"):  # the Woodbury-updated cycle (formed, AMG takes more: 26 against 16)
-        plain = fem.make_solver(K + sp.identity(K.shape[0]) * 0.05, fixed, **kwargs)
-        plain.solve(loads, prescribed=prescribed)
-        assert max(solver.last_iterations) <= max(plain.last_iterations) + 5
     with pytest.raises(InputError, match="low-rank"):
         fem.make_solver(K, fixed, low_rank=fem.LowRank(factor[:, :-3], low_rank.weights), **kwargs)

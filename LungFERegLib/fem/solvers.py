@@ -47,12 +47,12 @@ DIRECT_MAX_DOFS = 10_000
 PARDISO_DIRECT_MAX_DOFS = 150_000
 
 #: AMG-CG forms a ``LowRank`` term into its matrix when that adds at most this many times the
-#: matrix's own nonzeros (``LowRank.entries``, a bound), and else keeps it beside the matrix (the
-#: Woodbury-updated cycle: one cycle per row of the factor). COPD 1, graded mesh, 247 k dofs, 30
-#: landmarks (90 rows, 4.8 M entries against 8.7 M): formed, setup + solve 1.5 + 3.5 s; beside,
-#: 0.3 + 7.6 s. On the 3.3 mm lattice the same 30 landmarks would add 57-98 M entries to 3 M. The
-#: direct factors always keep it beside (its dense blocks fill the factor: COPD 1's lattice fit
-#: with 30 landmarks 80 -> 28 s).
+#: matrix's own nonzeros (``LowRank.entries``, a bound), and else keeps it beside the matrix (CG on
+#: the sum, the sparse part's cycle as preconditioner). COPD 1, graded mesh, 247 k dofs (8.7 M
+#: nonzeros), 30 landmarks with their neighbourhoods thinned to 4.8 M entries: formed, setup + solve
+#: 1.5 + 3.5 s; beside, 0.3 + 6.2 s (33 iterations; 56 and 10.1 s with 150 landmarks). Unthinned
+#: they would add 560 M entries. The direct factors always keep it beside (its dense blocks fill
+#: the factor: COPD 1's lattice fit with 30 landmarks 80 -> 28 s).
 AMG_FORMED_LOW_RANK = 1.0
 
 #: The AMG-CG preconditioners of ``LinearSolver`` (``amg_preconditioner``): "smoothed" where one
@@ -113,9 +113,9 @@ def stacked_low_rank(parts) -> LowRank | None:
 
 
 class _Woodbury:
-    """(M^-1 + V' W V)^-1 r = M r - Z S^-1 V M r with Z = M V' (N, c), S = W^-1 + V Z (c, c):
-    the inverse of a sparse part (applied by ``apply``: a factor's solve, or AMG's cycle as M)
-    updated by the low-rank term (V, W), exact when M is the sparse part's inverse."""
+    """(A + V' W V)^-1 r = M r - Z S^-1 V M r with M = A^-1 (applied by ``apply``: a factor's
+    solve), Z = M V' (N, c) and S = W^-1 + V Z (c, c): the Woodbury identity, c + 1 solves with
+    A's factor where the sum's factor would fill with V' W V's dense blocks."""
 
     def __init__(self, apply, factor: sp.csr_matrix, weights: np.ndarray) -> None:
         self._apply, self._factor = apply, factor
@@ -126,6 +126,7 @@ class _Woodbury:
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         y = self._apply(rhs)
         return y - self._Z @ la.cho_solve(self._capacitance, self._factor @ y)
+
 
 def _direct_backend(requested: str, have_points: bool) -> str:
     """The factor a direct LinearSolver uses: "pardiso", "superlu-nd" or "superlu-colamd"."""
@@ -225,7 +226,7 @@ class LinearSolver:
     def _set_up(self, A: sp.csr_matrix, fixed: np.ndarray, progress: Progress = None) -> None:
         self._A_ff = A[self.free_dofs][:, self.free_dofs].tocsr()
         self._A_fc = A[self.free_dofs][:, self.fixed_dofs].tocsr()
-        self._woodbury = None  # the low-rank update of this factor or hierarchy, made at the first solve
+        self._update = None  # the low-rank term for this factor (a _Woodbury; AMG: V on its dofs), at the first solve
         start = time.perf_counter()
         if progress is not None:
             progress(0.0, f"setting up {self.backend} solver ({self.n_free} free dofs)")
@@ -332,10 +333,10 @@ class LinearSolver:
             return self._solve_amg(b)
         if not self._beside:
             return self._solve_direct(b)
-        if self._woodbury is None:
-            self._woodbury = _Woodbury(self._solve_direct, self.low_rank.factor[:, self.free_dofs].tocsr(),
+        if self._update is None:
+            self._update = _Woodbury(self._solve_direct, self.low_rank.factor[:, self.free_dofs].tocsr(),
                                        self.low_rank.weights)
-        return self._woodbury.solve(b)
+        return self._update.solve(b)
 
     def _solve_direct(self, b: np.ndarray) -> np.ndarray:
         x = self._lu.solve(b)
@@ -388,31 +389,25 @@ class LinearSolver:
 
 
     def _amg_operators(self) -> tuple:
-        """AMG-CG's system and preconditioner: the sparse matrix and its hierarchy's cycle, or with
-        a low-rank term their sum as an operator and the cycle updated by the Woodbury identity
-        (c cycles once per hierarchy, then CG takes about the sparse part's iterations)."""
+        """AMG-CG's system and preconditioner: the sparse matrix and its hierarchy's cycle; with a
+        low-rank term beside it, their sum as an operator and the sparse part's cycle (COPD 1,
+        247 k dofs: 33 CG iterations with 30 landmarks, 56 with 150, against 18 for the cycle
+        updated by the Woodbury identity, which costs one cycle per row of V: 90 and 450)."""
         if not self._beside:
             return self._amg_system, self._preconditioner
-        if self._woodbury is None:
+        if self._update is None:  # V on the AMG system's dofs
             factor = self.low_rank.factor.tocsc()
             if self._padded:  # full size: the fixed dofs' columns left out
                 keep = np.zeros(self.n_dofs, dtype=bool)
                 keep[self.free_dofs] = True
-                factor = (factor @ sp.diags(keep.astype(float))).tocsr()
+                self._update = (factor @ sp.diags(keep.astype(float))).tocsr()
             else:
-                factor = factor[:, self.free_dofs].tocsr()
-            cycle = self._preconditioner
-
-            def apply(x: np.ndarray) -> np.ndarray:
-                return cycle @ x if x.ndim == 1 else np.column_stack([cycle @ column for column in x.T])
-
-            self._woodbury = (factor, _Woodbury(apply, factor, self.low_rank.weights))
-        factor, woodbury = self._woodbury
-        weights, size = self.low_rank.weights, self._amg_system.shape[0]
-        matrix = self._amg_system
+                self._update = factor[:, self.free_dofs].tocsr()
+        factor, weights, matrix = self._update, self.low_rank.weights, self._amg_system
+        size = matrix.shape[0]
         system = spla.LinearOperator((size, size), dtype=float,
                                      matvec=lambda x: matrix @ x + factor.T @ (weights * (factor @ x)))
-        return system, spla.LinearOperator((size, size), dtype=float, matvec=woodbury.solve)
+        return system, self._preconditioner
 
 
 def _checked_amg_kind(kind: str) -> str:
