@@ -13,7 +13,9 @@ user could run without any FE model). The FE displacement is sampled trilinearly
 Usage: ``.venv/bin/python benchmarks/validate_landmarks.py [--data ../shared/data] [--cases 1,2,3]
 [--counts 10,30,150] [--seeds 0,1,2] [--fine hyperelastic] [--hilum fixed] [--weight W] [--radius MM]
 [--mesher stuffing|gmsh --surface-mesh-size MM --far-power P] [--out DIR] [--reuse] [--report PATH.md]``.
-Writes benchmarks/results/validate_landmarks.md and .json (``--report``: elsewhere).
+Writes benchmarks/results/validate_landmarks.md and .json (``--report``: elsewhere), after every fit
+(marked partial until the last). Run in parts (e.g. one process per case on several cores), then
+``--merge PART.json ...`` writes one report of their cases (the same options required).
 """
 
 from __future__ import annotations
@@ -89,7 +91,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("/tmp/lungfereg_validate_landmarks"))
     parser.add_argument("--reuse", action="store_true", help="reuse the unconstrained fits already in --out")
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "validate_landmarks.md")
+    parser.add_argument("--merge", type=Path, nargs="+", help="the JSON records of runs in parts: one report of them")
     args = parser.parse_args()
+    if args.merge:
+        return merge_records(args.merge, args.report)
     options = RegistrationOptions(fine=args.fine, hilum=args.hilum, landmark_weight=args.weight,
                                   landmark_radius_mm=args.radius, mesher=args.mesher,
                                   surface_mesh_size_mm=args.surface_mesh_size,
@@ -135,35 +140,68 @@ def main() -> int:
                       f"{row['tre_unconstrained']:.2f}, landmarks {row['tre_landmarks']:.2f}, TPS {row['tre_tps']:.2f} mm; "
                       f"HD {fit['hausdorff_percent']:.2f} % ({plain['hausdorff_percent']:.2f} unconstrained), "
                       f"{fit['wall_s']} s", flush=True)
-        record["cases"][f"copd{number}"] = {"unconstrained": plain, "usable_landmarks": int(len(usable)), "rows": rows}
-    write_report(record, counts, args.report)
+                record["cases"][f"copd{number}"] = {"unconstrained": plain, "usable_landmarks": int(len(usable)),
+                                                    "rows": rows}
+                write_report(record, args.report, partial=True)  # a record of every fit so far
+    write_report(record, args.report)
     return 0
 
 
-def write_report(record: dict, counts: list[int], path: Path) -> None:
-    """The markdown table (means over seeds) and the JSON beside it."""
-    lines = [f"# Landmark constraints, held-out TRE ({record['date']})", "", f"`{record['command']}`", "",
-             f"machine: {record['machine']}", "", f"options: {record['options']}", "",
+def merge_records(paths: list[Path], report: Path) -> int:
+    """One report of the cases of several records (runs in parts) of the same options."""
+    records = [json.loads(path.read_text()) for path in paths]
+    if any(r["options"] != records[0]["options"] for r in records):
+        raise SystemExit("--merge: the records were run with different options: "
+                         + "; ".join(f"{p}: {r['options']}" for p, r in zip(paths, records)))
+    if any(r.get("partial") for r in records):
+        raise SystemExit("--merge: " + ", ".join(str(p) for p, r in zip(paths, records) if r.get("partial"))
+                         + " did not finish (partial)")
+    merged = dict(records[0], command="; ".join(r["command"] for r in records), cases={})
+    for r in records:
+        merged["cases"].update(r["cases"])
+    write_report(merged, report)
+    return 0
+
+
+def write_report(record: dict, path: Path, partial: bool = False) -> None:
+    """The markdown tables (means over seeds, then each seed) and the JSON beside it; partial: the
+    run has not finished (said in both)."""
+    record["partial"] = partial
+    lines = [f"# Landmark constraints, held-out TRE ({record['date']})", "",
+             *(["**Partial: the run has not finished; these are the fits done so far.**", ""] if partial else []),
+             f"`{record['command']}`", "", f"machine: {record['machine']}", "", f"options: {record['options']}", "",
              "Mean TRE (mm) over the landmarks NOT used in the fit, mean over seeds; HD: Hausdorff distance of the "
              "constrained fit (unconstrained in brackets).", "",
-             "| case | n | identity | unconstrained | with landmarks | change | thin-plate spline | HD % | s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| case | n | seeds | identity | unconstrained | with landmarks | change | thin-plate spline | HD % | s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = ("tre_identity", "tre_unconstrained", "tre_landmarks", "tre_tps", "hausdorff_percent", "wall_s")
     for case, data in record["cases"].items():
-        for n in counts:
+        for n in sorted({r["n"] for r in data["rows"]}):
             rows = [r for r in data["rows"] if r["n"] == n]
-            if not rows:
-                continue
-            mean = {key: float(np.mean([r[key] for r in rows])) for key in
-                    ("tre_identity", "tre_unconstrained", "tre_landmarks", "tre_tps", "hausdorff_percent", "wall_s")}
+            mean = {key: float(np.mean([r[key] for r in rows])) for key in keys}
             change = 100 * (mean["tre_landmarks"] / mean["tre_unconstrained"] - 1)
-            lines.append(f"| {case} | {n} | {mean['tre_identity']:.2f} | {mean['tre_unconstrained']:.2f} | "
+            lines.append(f"| {case} | {n} | {len(rows)} | {mean['tre_identity']:.2f} | {mean['tre_unconstrained']:.2f} | "
                          f"**{mean['tre_landmarks']:.2f}** | {change:+.0f} % | {mean['tre_tps']:.2f} | "
                          f"{mean['hausdorff_percent']:.2f} ({data['unconstrained']['hausdorff_percent']:.2f}) | "
                          f"{mean['wall_s']:.0f} |")
+    lines += ["", "Each fit: held-out TRE with landmarks / thin-plate spline (mm), the better in bold.", "",
+              "| case | n | seed | FE | TPS | HD % | inverted | s |", "|---|---|---|---|---|---|---|---|"]
+    wins = total = 0
+    for case, data in record["cases"].items():
+        for r in sorted(data["rows"], key=lambda r: (r["n"], r["seed"])):
+            fe, tps = r["tre_landmarks"], r["tre_tps"]
+            wins, total = wins + (fe < tps), total + 1
+            lines.append(f"| {case} | {r['n']} | {r['seed']} | {'**%.2f**' % fe if fe < tps else '%.2f' % fe} | "
+                         f"{'**%.2f**' % tps if tps <= fe else '%.2f' % tps} | {r['hausdorff_percent']:.2f} | "
+                         f"{r['inverted']} | {r['wall_s']:.0f} |")
+    lines += ["", f"The FE fit is below the spline in {wins} of {total} fits."]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-    path.with_suffix(".json").write_text(json.dumps(record, indent=1))
-    print("\n".join(lines))
+    for target, text in ((path, "\n".join(lines) + "\n"), (path.with_suffix(".json"), json.dumps(record, indent=1))):
+        part = target.with_name(target.name + ".part")  # whole files only: written beside, then renamed
+        part.write_text(text)
+        part.replace(target)
+    if not partial:
+        print("\n".join(lines))
 
 
 if __name__ == "__main__":
