@@ -321,7 +321,7 @@ def _fine_options(options: RegistrationOptions):
     if fine == "displacement":
         return DisplacementOptions()
     if fine == "image":
-        return ImageOptions(fit_offset=options.fit_hu_offset)
+        return ImageOptions(fit_offset=options.fit_hu_offset, hilum_translation=options.hilum == "translate")
     return NoOptions()
 
 

@@ -278,6 +278,41 @@ def test_an_hu_offset_between_the_scans_is_reported_and_with_fit_hu_offset_fitte
     assert rms_J(ignored) > 2.0 * rms_J(fitted), (rms_J(ignored), rms_J(fitted))
 
 
+def test_with_hilum_translate_the_image_step_fits_a_moved_hilum(affine_case, image_run):
+    """An EI scan of the same map with the whole lung, hilum included, moved by t = (2.5, -1.5,
+    3.0) mm (a carina that moved between the phases): with the hilum fixed the fit cannot follow
+    it there; with --hilum translate the image step fits each lung's hilum translation with u
+    (the coarse fit's shift corrected) and recovers t and the displacement field."""
+    geometry, ee_mask, _, fixed, ee_ct, _ = affine_case
+    t = np.array([2.5, -1.5, 3.0])
+    x = geometry.voxel_centres_lps().reshape(-1, 3)
+    hilum = np.array([RADII[0], 0.0, 0.0])
+    X_of_x = hilum + (x - t - hilum) @ np.linalg.inv(AFFINE).T
+    ei_mask = (((X_of_x / RADII) ** 2).sum(axis=1) <= 1.0).reshape(geometry.array_shape)
+    ei_inside = (_texture(X_of_x) + 1000.0) / np.linalg.det(AFFINE) - 1000.0
+    ei_ct = np.where(ei_mask, ei_inside.reshape(geometry.array_shape), 40.0)
+    moved = (geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct)
+    deep = _deep_lung(image_run, ee_mask, geometry)
+    points = geometry.voxel_centres_lps()[deep]
+    expected = t + (points - hilum) @ (AFFINE - np.eye(3)).T
+
+    def rms(result) -> float:
+        return float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))))
+
+    held = _register(moved, "image")
+    translated = _register(moved, "image", hilum="translate")
+    info = translated.summary["loads"]["fine_info"]
+    (lung, shift), = translated.summary["loads"]["hilum_shift_mm"].items()
+    assert set(info["hilum_translation_mm"]) == {lung}
+    np.testing.assert_allclose(shift, t, atol=0.2)  # within 0.11 mm
+    assert translated.summary["mesh"]["inverted_elements"] == 0
+    assert rms(translated) < 0.15 and rms(held) > 5 * rms(translated), (rms(held), rms(translated))  # 0.09, 0.93
+    # a hilum that did not move stays put: the unmoved pair with --hilum translate fits the same map
+    still = _register(affine_case, "image", hilum="translate")
+    assert np.linalg.norm(still.summary["loads"]["hilum_shift_mm"][lung]) < 0.2  # 0.12
+    np.testing.assert_allclose(still.grid_displacement[deep], image_run.grid_displacement[deep], atol=0.2)
+
+
 def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):
     """CTs that extend far beyond the lung (a clinical field of view; here 24 voxels of soft
     tissue around the test CT) are cropped to what the fit reads before smoothing, so the fit is

@@ -54,7 +54,7 @@ from ..fem import (
     node_dofs,
 )
 from ..io import InputError
-from ..mesh import TetMesh, tet_signed_volumes
+from ..mesh import TetMesh, node_components, tet_signed_volumes
 from ..progress import Progress
 from ..resample import locate_inside
 from .image_mismatch import (
@@ -134,7 +134,12 @@ class ImageOptions:
     ``ei_offset_suggested_HU`` reports the offset the fit would take at the end
     (``ImageMismatch.best_shift``), and a warning suggests the option beyond ``OFFSET_WARNING_HU``.
     coarse_grid: control-point spacing, in mesh sizes, of the unknowns of every level but the last
-    (see the module docstring); None: the nodal displacements at every level."""
+    (see the module docstring); None: the nodal displacements at every level.
+    hilum_translation: the hilum (fixed) nodes of each lung move by a translation fitted with u
+    (three more unknowns per lung, eliminated like the offset: ``_Bordered``), for scans whose
+    carina moves between the phases (not in one scanner frame, or a patient who moved); reported
+    as ``hilum_translation_mm`` ({lung: [x, y, z]}), and with the previous fit's shift as
+    ``hilum_shift_mm``. Off: the hilum keeps the previous fit's position. ``--hilum translate``."""
 
     levels_mm: tuple[float, ...] = (1.5, 0.5)
     iterations_per_level: int | tuple[int, ...] = (5, 4)
@@ -146,6 +151,7 @@ class ImageOptions:
     motion_margin_mm: float = 10.0
     fit_offset: bool = False
     coarse_grid: float | None = 3.0
+    hilum_translation: bool = False
 
     def counts(self) -> tuple[int, ...]:
         """The iterations of each level; ValueError for a count per level that does not match or a
@@ -276,17 +282,90 @@ def _level_solver(system: sp.csr_matrix, basis: sp.csr_matrix | None, controls: 
     return nodal_solver, nodal_solver
 
 
+def hilum_translations(mesh: TetMesh, fixed_nodes: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """T (3n, 3L) on interleaved dofs: the displacement of the fixed (hilum) nodes when the hilum of
+    each of the L lungs that has fixed nodes moves by a translation t_l (LPS mm, columns 3l..3l+2),
+    and those lungs' component labels (L,) (``mesh.node_components``)."""
+    fixed = np.asarray(fixed_nodes, dtype=np.intp)
+    lung = node_components(mesh.n_nodes, mesh.tets)[1][fixed]
+    labels = np.unique(lung)
+    column = np.searchsorted(labels, lung)
+    rows = (3 * fixed[:, None] + np.arange(3)).ravel()
+    columns = (3 * column[:, None] + np.arange(3)).ravel()
+    return sp.csr_matrix((np.ones(rows.size), (rows, columns)), shape=(3 * mesh.n_nodes, 3 * len(labels))), labels
+
+
+@dataclass(frozen=True)
+class _Bordered:
+    """The Gauss-Newton system of the level's unknowns du (the level solver's: nodes or control
+    points, hilum held) bordered by m further unknowns z (the hilum translations t, the HU offset):
+
+        [[H, F], [F', D]] [du; z] = [r; r_z]   by its Schur complement C = D - F' X, X = S F,
+
+    with S the level solver (H restricted to the level's unknowns) and F (3n, m) the coupling
+    columns; m more solves per level. ``translations`` T (3n, 3L) or None: z starts with t, and the
+    returned du includes T t on the hilum nodes."""
+
+    solver: object
+    coupling: np.ndarray
+    coupled: np.ndarray
+    schur: np.ndarray
+    translations: sp.csr_matrix | None
+
+    @staticmethod
+    def of(solver, system: sp.spmatrix, low_rank, translations: sp.csr_matrix | None,
+           offset_column: np.ndarray | None, offset_diagonal: float) -> _Bordered | None:
+        """The border of a level's frozen matrix system (3n, 3n) plus low_rank (``fem.LowRank`` or
+        None): the translations T (3n, 3L) and/or the offset's column c (3n,) and diagonal e."""
+        columns, corner = [], []
+        if translations is not None and translations.shape[1]:
+            T = translations.toarray()
+            HT = system @ T + (0.0 if low_rank is None else low_rank.times(T))
+            columns.append(HT)
+            corner.append(T.T @ HT)
+        else:
+            translations = None
+        if offset_column is not None:
+            columns.append(offset_column[:, None])
+        if not columns:
+            return None
+        coupling = np.hstack(columns)
+        D = np.zeros((coupling.shape[1], coupling.shape[1]))
+        if translations is not None:
+            m = translations.shape[1]
+            D[:m, :m] = corner[0]
+            if offset_column is not None:
+                D[:m, m] = D[m, :m] = translations.T @ offset_column
+        if offset_column is not None:
+            D[-1, -1] = offset_diagonal
+        coupled = solver.solve(coupling)
+        return _Bordered(solver, coupling, coupled, D - coupling.T @ coupled, translations)
+
+    def solve(self, rhs: np.ndarray, border_rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(du (3n,), z (m,)) for the right-hand sides rhs (3n,) of u (all dofs: the hilum's rows
+        give the translations' own) and border_rhs (the offset's, if fitted)."""
+        y = self.solver.solve(rhs)
+        own = np.concatenate([([] if self.translations is None else self.translations.T @ rhs), border_rhs])
+        z = np.linalg.solve(self.schur, own - self.coupling.T @ y)
+        du = y - self.coupled @ z
+        if self.translations is not None:
+            du = du + self.translations @ z[:self.translations.shape[1]]
+        return du, z
+
+
 def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, problem: FitProblem,
                         u: np.ndarray, offset: float, count: int, basis, controls, nodal_solver,
-                        fit_offset: bool, report) -> tuple:
+                        fit_offset: bool, report, translations: sp.csr_matrix | None = None) -> tuple:
     """``count`` modified Gauss-Newton iterations of one level from u (n, 3) mm and the EI CT's
-    HU offset: the matrix (and the offset's Schur complement) frozen at the first iteration, a
-    backtracking line search that lowers the objective and inverts nothing. report(rms HU) is
-    called after each iteration. Returns (u, offset, the last accepted ImageState, nodal solver)."""
+    HU offset: the matrix (and the border of the offset and hilum translations T (3n, 3L), if
+    fitted: ``_Bordered``) frozen at the first iteration, a backtracking line search that lowers
+    the objective and inverts nothing. report(rms HU) is called after each iteration. Returns (u,
+    offset, the last accepted ImageState, nodal solver)."""
     mesh, surf, target = problem.mesh, problem.surface, problem.target
     tree = target.tree
     fixed_dofs = node_dofs(problem.regions.fixed_nodes)
     state = mismatch.state(u, offset)
+    border = None
     for iteration in range(count):
         robust = mismatch.robust_weights(state)
         g_matrix = mismatch.jacobian(state)
@@ -297,15 +376,17 @@ def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, pr
             system = regularisers.matrix(g_matrix.T @ weighted, springs)
             level_solver, nodal_solver = _level_solver(system, basis, controls, nodal_solver, fixed_dofs,
                                                        problem.solver.method, mesh.points, regularisers.low_rank)
-            if fit_offset:  # the offset's row and column of the Gauss-Newton matrix, frozen likewise
-                coupling = weighted.T @ state.volume_ratio  # d r / d offset = J per voxel
-                coupled = level_solver.solve(coupling)
-                schur = float(np.sum(robust * state.volume_ratio**2) - coupling @ coupled)
-        du = level_solver.solve(rhs)
+            # the offset's row and column of the Gauss-Newton matrix (d r / d offset = J per voxel), frozen likewise
+            border = _Bordered.of(level_solver, system, regularisers.low_rank, translations,
+                                  weighted.T @ state.volume_ratio if fit_offset else None,
+                                  float(np.sum(robust * state.volume_ratio**2)) if fit_offset else 0.0)
         shift = 0.0
-        if fit_offset:  # the bordered system [[H, c], [c', e]] by its Schur complement
-            shift = (-float(np.sum(robust * state.volume_ratio * state.residual)) - coupling @ du) / schur
-            du = du - coupled * shift
+        if border is None:
+            du = level_solver.solve(rhs)
+        else:
+            offset_rhs = [-float(np.sum(robust * state.volume_ratio * state.residual))] if fit_offset else []
+            du, z = border.solve(rhs, np.asarray(offset_rhs))
+            shift = float(z[-1]) if fit_offset else 0.0
         du = du.reshape(-1, 3)
         current = regularisers.objective(mismatch.energy(state), u, springs)
         image_rms = float(np.sqrt(np.mean(state.residual**2)))
@@ -361,6 +442,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
     image_rms: list[float] = []
     total = sum(counts)
     nodal_solver, offset, level_unknowns = None, 0.0, []
+    fixed = problem.regions.fixed_nodes
+    translations, lungs = hilum_translations(mesh, fixed) if options.hilum_translation else (None, None)
     fixed_free = 3 * n - len(node_dofs(problem.regions.fixed_nodes))
     for sigma, count, spacing in zip(options.levels_mm, counts, bases):
         basis, controls = ((None, None) if spacing is None
@@ -377,7 +460,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
                 progress(len(image_rms) / total, f"image level {sigma:g} mm: intensity rms {rms_hu:.1f} HU")
 
         u, offset, state, nodal_solver = _gauss_newton_level(mismatch, regularisers, problem, u, offset, count, basis,
-                                                             controls, nodal_solver, options.fit_offset, report)
+                                                             controls, nodal_solver, options.fit_offset, report,
+                                                             translations)
         history.append(surface_plane_rms(u, surf, target, tree))
     info = {"levels_mm": list(options.levels_mm), "iterations_per_level": list(counts), "alpha": options.alpha,
             "beta": options.beta, "image_rms_HU": image_rms, "coarse_grid_mm": grid_mm,
@@ -385,5 +469,12 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
             "ee_ct_crop_size": list(ee_geometry.size), "ei_ct_crop_size": list(ei_geometry.size),
             "ei_offset_HU": offset if options.fit_offset else None,
             "ei_offset_suggested_HU": offset + mismatch.best_shift(state)}
+    if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
+        moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
+        info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
+        total = {lung: list(shift) for lung, shift in previous.info.get("hilum_shift_mm", {}).items()}
+        for label, t in zip(lungs, moved):
+            total[f"lung{label}"] = (np.asarray(total.get(f"lung{label}", np.zeros(3))) + t).tolist()
+        info["hilum_shift_mm"] = total
     warn_about_calibration(info["ei_offset_suggested_HU"], options.fit_offset)
     return FitResult(u, {}, total, surface_plane_rms(u, surf, target, tree), history, info)
