@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .io import InputError
-from .mesh import TetMesh
+from .mesh import TetMesh, tet_signed_volumes
 
 log = logging.getLogger(__name__)
 
@@ -262,8 +262,9 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
     """The fit term (``fit.terms.LinearResiduals``) of the used landmarks: each pulls the
     displacement of its neighbourhood toward Y_l - X_l with stiffness_mn_per_mm times its weight
     (per axis). radius_mm 0: the displacement interpolated at X_l itself; R > 0: the Gaussian-
-    weighted mean displacement (weights exp(-d^2 / 2R^2)) of the nodes of its lung within 2 R of X_l,
-    so that a landmark says how the tissue around it moves, not only the point. Its Hessian couples
+    weighted mean displacement of the tissue of its lung within 2 R of X_l (each node weighted by
+    exp(-d^2 / 2R^2) times its share of the volume, a quarter of its tets'), so that a landmark says
+    how the tissue around it moves, not only the point. Its Hessian couples
     every pair of a neighbourhood's dofs (30 landmarks on the COPD meshes: 57-98 M entries), so the
     solvers take it as a ``fem.LowRank``, never formed."""
     from .fit.terms import node_mean_targets, point_targets
@@ -289,7 +290,11 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
         lonely = np.flatnonzero(np.bincount(rows, minlength=len(centres)) == 0)
         rows = np.concatenate([rows, lonely])
         nodes = np.concatenate([nodes, mesh.tets[placed.tets[used][lonely], 0]])
-    kernel = np.exp(-0.5 * np.sum((mesh.points[nodes] - centres[rows]) ** 2, axis=1) / radius_mm**2)
+    # each node stands for its share of the tissue (a quarter of its tets' volume), so that the mean
+    # is over the volume, not over the nodes, which a graded mesh crowds near the surface
+    volume = np.bincount(mesh.tets.ravel(), np.repeat(np.abs(tet_signed_volumes(mesh.points, mesh.tets)) / 4.0, 4),
+                         minlength=mesh.n_nodes)
+    kernel = volume[nodes] * np.exp(-0.5 * np.sum((mesh.points[nodes] - centres[rows]) ** 2, axis=1) / radius_mm**2)
     kernel /= np.bincount(rows, kernel, minlength=len(centres))[rows]
     node_weights = sp.csr_matrix((kernel, (rows, nodes)), shape=(len(centres), mesh.n_nodes))
     return node_mean_targets("landmarks", node_weights, placed.pairs.motion_mm[used], weights)

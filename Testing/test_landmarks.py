@@ -257,3 +257,32 @@ def test_a_landmark_with_a_radius_moves_a_weighted_mean_of_its_own_lungs_tissue(
     np.testing.assert_allclose(wide.weights, 3.0)
     point = landmark_term(mesh, placed, 3.0)  # radius 0: the interpolated point itself
     assert point.matrix.getnnz() == 2 * 3 * 4
+
+
+def test_a_landmarks_mean_is_over_the_tissue_volume_not_the_nodes_of_a_graded_mesh(tmp_path):
+    """On a mesh graded along x (nodes crowded toward x = 0, as a graded mesh crowds them near the
+    surface), a landmark's Gaussian mean of a linear displacement field is the field at the
+    landmark: each node weighs its share of the volume. Counting nodes alike (the weights before)
+    pulls the mean toward the crowded side, here by a millimetre."""
+    from LungFERegLib.landmarks import landmark_term, place_landmarks
+    from LungFERegLib.mesh import TetMesh, boundary_facets
+    from test_mechanics import box_mesh
+
+    box = box_mesh((24, 12, 12), (1.0, 1.0, 1.0))
+    points = box.points * [80.0, 40.0, 40.0]
+    points[:, 0] = 80.0 * box.points[:, 0] ** 2  # spacing from 0.14 mm at x = 0 to 6.5 mm at x = 80
+    mesh = TetMesh(points, box.tets)
+    centre = np.array([[20.0, 20.0, 20.0]])  # spacing along x 1.5 mm at x = 4 to 4.5 mm at x = 36
+    pairs = read_landmark_pairs(write_csv(tmp_path / "ee.csv", centre), write_csv(tmp_path / "ei.csv", centre))
+    facets, _ = boundary_facets(mesh.tets)
+    placed = place_landmarks(mesh, pairs, mesh.points[np.unique(facets)], mesh.points[np.unique(facets)])
+    term = landmark_term(mesh, placed, 1.0, radius_mm=8.0)
+    gradient = np.array([[0.10, -0.05, 0.02], [0.03, 0.08, 0.0], [-0.02, 0.01, 0.12]])
+    field = (mesh.points - centre) @ gradient.T + [1.0, -2.0, 0.5]
+    mean = term.residuals(field).reshape(3)  # motion 0: the mean itself
+    np.testing.assert_allclose(mean, [1.0, -2.0, 0.5], atol=0.01)  # within 0.0045
+    rows = term.matrix.tocsr()[0]  # the x row: which nodes, and the kernel alone as the old weights
+    nodes = rows.indices // 3
+    kernel = np.exp(-0.5 * np.sum((mesh.points[nodes] - centre) ** 2, axis=1) / 8.0**2)
+    by_count = kernel @ field[nodes] / kernel.sum()
+    assert np.abs(by_count - [1.0, -2.0, 0.5]).max() > 0.08, by_count  # 0.108: the mean 1.1 mm off, at x = 18.9
