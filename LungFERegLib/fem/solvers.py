@@ -8,15 +8,14 @@ load pattern per column. Matrices are (3n, 3n) on interleaved dofs (``elasticity
 ``LowRank`` is a term V' diag(w) V added to the matrix without forming it (matched points: each
 couples every dof of its neighbourhood, tens of millions of entries as a sparse matrix): the
 factor is of the sparse part alone and the solve adds the update by the Woodbury identity; AMG-CG
-runs on the sum as an operator, its preconditioner the sparse part's hierarchy corrected by the
-same identity.
+forms it where that is cheap, else runs on the sum as an operator, preconditioned by the sparse
+part's hierarchy.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,10 +48,11 @@ PARDISO_DIRECT_MAX_DOFS = 150_000
 #: AMG-CG forms a ``LowRank`` term into its matrix when that adds at most this many times the
 #: matrix's own nonzeros (``LowRank.entries``, a bound), and else keeps it beside the matrix (CG on
 #: the sum, the sparse part's cycle as preconditioner). COPD 1, graded mesh, 247 k dofs (8.7 M
-#: nonzeros), 30 landmarks with their neighbourhoods thinned to 4.8 M entries: formed, setup + solve
-#: 1.5 + 3.5 s; beside, 0.3 + 6.2 s (33 iterations; 56 and 10.1 s with 150 landmarks). Unthinned
-#: they would add 560 M entries. The direct factors always keep it beside (its dense blocks fill
-#: the factor: COPD 1's lattice fit with 30 landmarks 80 -> 28 s).
+#: nonzeros), 30 landmarks over 232 nodes each (4.8 M entries): formed, setup + solve 1.5 + 3.5 s;
+#: beside, 0.3 + 6.2 s (33 CG iterations; 150 landmarks: 56 and 10.1 s). Over all their nodes
+#: within 2R (about 2500 each there) the 30 would add 560 M entries: beside. The direct factors
+#: always keep it beside (its dense blocks fill the factor: COPD 1's lattice fit with 30 landmarks
+#: 80 -> 28 s).
 AMG_FORMED_LOW_RANK = 1.0
 
 #: The AMG-CG preconditioners of ``LinearSolver`` (``amg_preconditioner``): "smoothed" where one
@@ -259,7 +259,8 @@ class LinearSolver:
 
     @property
     def _beside(self) -> bool:
-        """Whether a low-rank term is kept beside the matrix (Woodbury) rather than formed into it."""
+        """Whether a low-rank term is kept beside the matrix (Woodbury, or CG on the sum) rather than
+        formed into it."""
         return self.low_rank is not None and not self.low_rank_formed
 
     def _setup_one_thread(self, A: sp.csr_matrix, fixed: np.ndarray, points: np.ndarray | None) -> None:
@@ -386,7 +387,6 @@ class LinearSolver:
             out[:, col] = x[self.free_dofs] if self._padded else x
         logger.debug("AMG-CG iterations %s", self.last_iterations)
         return out
-
 
     def _amg_operators(self) -> tuple:
         """AMG-CG's system and preconditioner: the sparse matrix and its hierarchy's cycle; with a

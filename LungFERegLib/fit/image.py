@@ -26,7 +26,8 @@ noise no more than it penalises the smooth strain the lung really undergoes, the
 
 Gauss–Newton on u: each iteration linearises I_EI at the current positions (image gradient in world
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
-(G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed, by the same solvers as the
+(G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed (or, ``hilum_translation``,
+moved by a translation per lung fitted with du: ``_Bordered``), by the same solvers as the
 mechanics: one factor per smoothing level (PARDISO's Cholesky, or a float32 SuperLU factor refined
 in float64), reused by the later iterations of that level, which only rebuild the right-hand side;
 successive nodal levels keep the matrix's sparsity, so PARDISO analyses it once.
@@ -317,12 +318,12 @@ class _Bordered:
            offset_column: np.ndarray | None, offset_diagonal: float) -> _Bordered | None:
         """The border of a level's frozen matrix system (3n, 3n) plus low_rank (``fem.LowRank`` or
         None): the translations T (3n, 3L) and/or the offset's column c (3n,) and diagonal e."""
-        columns, corner = [], []
+        columns, corner = [], None
         if translations is not None and translations.shape[1]:
             T = translations.toarray()
             HT = system @ T + (0.0 if low_rank is None else low_rank.times(T))
             columns.append(HT)
-            corner.append(T.T @ HT)
+            corner = T.T @ HT
         else:
             translations = None
         if offset_column is not None:
@@ -333,7 +334,7 @@ class _Bordered:
         D = np.zeros((coupling.shape[1], coupling.shape[1]))
         if translations is not None:
             m = translations.shape[1]
-            D[:m, :m] = corner[0]
+            D[:m, :m] = corner
             if offset_column is not None:
                 D[:m, m] = D[m, :m] = translations.T @ offset_column
         if offset_column is not None:
