@@ -185,8 +185,10 @@ class Mesher(enum.Enum):
 
 class Hilum(enum.Enum):
     """What the fixed airway/hilum region may do (LungFERegLib.pipeline.HILUM_MODES): stay put,
-    shift with its lung, or also deform with the surface in the hyperelastic step."""
+    shift with its lung, or also deform with the surface in the hyperelastic step; auto: shift
+    with the image step (both CTs), else stay put."""
 
+    AUTO = "auto"
     FIXED = "fixed"
     TRANSLATE = "translate"
     DEFORM = "deform"
@@ -239,7 +241,7 @@ class LungFERegParameterNode:
     regionalModuli: str = ""
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
-    hilum: Hilum = Hilum.FIXED
+    hilum: Hilum = Hilum.AUTO
     fitHuOffset: bool = False
     outputPrefix: str = "LungFEReg"
     createStrainVolumes: bool = True

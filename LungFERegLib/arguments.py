@@ -81,11 +81,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",
                    help="coarse load patterns: per-lung regional pressures (default) or the paper's two")
-    p.add_argument("--hilum", choices=HILUM_MODES, default="fixed",
-                   help="fixed: the airway/hilum region does not move (default); translate: each lung may "
-                        "also shift rigidly, fitted with the loads (scans whose airways are not at the same "
-                        "place, e.g. pre-aligned per phase); deform: as translate, then the hyperelastic step "
-                        "lets the hilum follow the EI surface too (needs --fine hyperelastic)")
+    p.add_argument("--hilum", choices=HILUM_MODES, default="auto",
+                   help="fixed: the airway/hilum region does not move; translate: each lung may also shift "
+                        "rigidly, fitted with the loads and by the image step (scans whose airways are not at "
+                        "the same place, e.g. pre-aligned per phase or a patient who moved); deform: as "
+                        "translate, then the hyperelastic step lets the hilum follow the EI surface too (needs "
+                        "--fine hyperelastic); auto (default): translate with the image step (both CTs), else "
+                        "fixed")
     p.add_argument("--fit-hu-offset", action="store_true",
                    help="image step: also fit one HU offset of the EI CT against the EE CT, for scans from "
                         "different scanners or protocols (mass preservation reads absolute HU; the summary "

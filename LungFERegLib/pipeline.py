@@ -53,12 +53,15 @@ __all__ = ["Cancelled", "ProgressCallback", "FINE_METHODS", "HILUM_MODES", "MATE
 #: model's equilibrium, so it always reports the neo-Hookean stress (--material is not read).
 FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image")
 #: "fixed": the airways/hilum region has u = 0 (the paper's). "translate": each lung, its hilum
-#: with it, may also translate rigidly, fitted with the loads (fit.coarse.translation_modes); for scans
-#: whose airways are not at the same place, e.g. per-phase pre-aligned data sets. "deform": as
-#: translate in the coarse fit, then the hyperelastic step releases the hilum, which follows the
-#: surface springs like the rest of the boundary (fit.hyperelastic, release_hilum),
-#: for scans whose hilum is not a rigidly moved copy of the EE one; needs --fine hyperelastic.
-HILUM_MODES = ("fixed", "translate", "deform")
+#: with it, may also translate rigidly, fitted with the loads (fit.coarse.translation_modes) and
+#: refitted by the pressure field and the image step (with u, from the CTs); for scans whose
+#: airways are not at the same place, e.g. per-phase pre-aligned data sets. "deform": as translate
+#: in the coarse fit, then the hyperelastic step releases the hilum, which follows the surface
+#: springs like the rest of the boundary (fit.hyperelastic, release_hilum), for scans whose hilum is
+#: not a rigidly moved copy of the EE one; needs --fine hyperelastic. "auto" (default): translate
+#: with the image step, whose CTs show where the hilum went (on phantoms with a still hilum it
+#: stays within 0.1 mm), else fixed, as masks alone cannot tell a moved hilum from a deformation.
+HILUM_MODES = ("auto", "fixed", "translate", "deform")
 #: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
 #: compressible neo-Hookean Cauchy stress, for large strains; after a surface-driven fine step the
 #: interior is first re-solved with that model from the fitted boundary displacement (Newton from
@@ -81,7 +84,7 @@ class RegistrationOptions:
     # level-set smoothing of the masks; None: half the mesh size (gmsh: the surface size)
     smoothing_mm: float | None = None
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
-    hilum: str = "fixed"  # one of HILUM_MODES: the fixed region stays put, each lung may shift, or also deform
+    hilum: str = "auto"  # one of HILUM_MODES: the fixed region stays put, each lung may shift, or also deform
     fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
     # regional stiffness: ((label, E kPa), ...) for the labels of the stiffness label map given to
     # register(); tets elsewhere keep youngs_modulus_kpa
@@ -635,7 +638,8 @@ def _field_of_view_summary(cuts: dict, problem: FitProblem, excluded: bool) -> d
 def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labels,
                       stiffness_geometry: ImageGeometry, landmarks: bool = False) -> RegistrationOptions:
     """The options validated, with "auto" resolved (the image step when both CTs are given, else
-    the hyperelastic step with landmarks, else the pressure field) and the hyperelastic step's material;
+    the hyperelastic step with landmarks, else the pressure field; the hilum translated with the
+    image step, else fixed) and the hyperelastic step's material;
     InputError for a combination the inputs or the fine step cannot honour, before any work."""
     options = options.validated()
     if bool(options.regional_moduli_kpa) != (stiffness_labels is not None):
@@ -652,6 +656,8 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
     if options.fine == "auto":
         masks_only = "hyperelastic" if landmarks else "pressure-field"
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else masks_only)
+    if options.hilum == "auto":  # the images show where the hilum went; masks alone do not
+        options = replace(options, hilum="translate" if options.fine == "image" else "fixed")
     if options.fine == "hyperelastic" and options.material != "neo-hookean":
         log.info("the hyperelastic fine step fits the neo-Hookean model, so its stress is reported")
         options = replace(options, material="neo-hookean")

@@ -85,7 +85,7 @@ def test_every_run_option_has_help_with_units():
         assert action.help and len(action.help) > 10, name
     assert "mm" in options["mesh_size"].help and "kPa" in options["E"].help and "0.5" in options["nu"].help
     assert options["nu"].default == 0.3 and options["fine"].default == "auto"
-    assert options["hilum"].default == "fixed" and options["hilum"].choices == ("fixed", "translate", "deform")
+    assert options["hilum"].default == "auto" and options["hilum"].choices == ("auto", "fixed", "translate", "deform")
     # the closing advice of run --help names only real options and values, and parses as a run
     recipe = re.search(r"(--mesher gmsh .*)\n", run.epilog).group(1).split()
     parsed = run.parse_args(["--ee", "a.nii", "--ei", "b.nii", "--out", "o", *recipe, "--hilum", "deform"])

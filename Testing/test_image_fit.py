@@ -182,6 +182,7 @@ def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     truth = strain_measures(AFFINE - np.eye(3))
     image = image_run
     surface_only = _register(affine_case, "pressure-field")
+    assert (image.summary["options"]["hilum"], surface_only.summary["options"]["hilum"]) == ("translate", "fixed")
     deep = _deep_lung(image, ee_mask, geometry)
     assert image.summary["mesh"]["inverted_elements"] == 0
     errors = {}
@@ -278,11 +279,12 @@ def test_an_hu_offset_between_the_scans_is_reported_and_with_fit_hu_offset_fitte
     assert rms_J(ignored) > 2.0 * rms_J(fitted), (rms_J(ignored), rms_J(fitted))
 
 
-def test_with_hilum_translate_the_image_step_fits_a_moved_hilum(affine_case, image_run):
+def test_the_image_step_fits_a_moved_hilum_by_default(affine_case, image_run):
     """An EI scan of the same map with the whole lung, hilum included, moved by t = (2.5, -1.5,
-    3.0) mm (a carina that moved between the phases): with the hilum fixed the fit cannot follow
-    it there; with --hilum translate the image step fits each lung's hilum translation with u
-    (the coarse fit's shift corrected) and recovers t and the displacement field."""
+    3.0) mm (a carina that moved between the phases): with --hilum fixed the fit cannot follow it
+    there; by default (auto: translate with the CTs) the image step fits each lung's hilum
+    translation with u (the coarse fit's shift corrected) and recovers t and the displacement
+    field; where the hilum did not move it stays within 0.2 mm of the fixed-hilum fit."""
     geometry, ee_mask, _, fixed, ee_ct, _ = affine_case
     t = np.array([2.5, -1.5, 3.0])
     x = geometry.voxel_centres_lps().reshape(-1, 3)
@@ -299,18 +301,19 @@ def test_with_hilum_translate_the_image_step_fits_a_moved_hilum(affine_case, ima
     def rms(result) -> float:
         return float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))))
 
-    held = _register(moved, "image")
-    translated = _register(moved, "image", hilum="translate")
+    held = _register(moved, "image", hilum="fixed")
+    translated = _register(moved, "image")
+    assert translated.summary["options"]["hilum"] == "translate"  # auto, resolved
     info = translated.summary["loads"]["fine_info"]
     (lung, shift), = translated.summary["loads"]["hilum_shift_mm"].items()
     assert set(info["hilum_translation_mm"]) == {lung}
     np.testing.assert_allclose(shift, t, atol=0.2)  # within 0.11 mm
     assert translated.summary["mesh"]["inverted_elements"] == 0
     assert rms(translated) < 0.15 and rms(held) > 5 * rms(translated), (rms(held), rms(translated))  # 0.09, 0.93
-    # a hilum that did not move stays put: the unmoved pair with --hilum translate fits the same map
-    still = _register(affine_case, "image", hilum="translate")
-    assert np.linalg.norm(still.summary["loads"]["hilum_shift_mm"][lung]) < 0.2  # 0.12
-    np.testing.assert_allclose(still.grid_displacement[deep], image_run.grid_displacement[deep], atol=0.2)
+    # a hilum that did not move stays put: on the unmoved pair the default fits the fixed hilum's map
+    still = _register(affine_case, "image", hilum="fixed")
+    assert np.linalg.norm(image_run.summary["loads"]["hilum_shift_mm"][lung]) < 0.2  # 0.12
+    np.testing.assert_allclose(image_run.grid_displacement[deep], still.grid_displacement[deep], atol=0.2)
 
 
 def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):

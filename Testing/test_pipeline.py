@@ -560,7 +560,7 @@ def test_hilum_deform_releases_the_hilum_in_the_hyperelastic_step_only(cases):
     with pytest.raises(InputError, match="--hilum deform .* fine step is 'springs': use --fine hyperelastic"):
         pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                           RegistrationOptions(mesh_size_mm=3.0, fine="springs", hilum="deform"))
-    with pytest.raises(InputError, match="unknown hilum mode 'loose'; choose fixed, translate, deform"):
+    with pytest.raises(InputError, match="unknown hilum mode 'loose'; choose auto, fixed, translate, deform"):
         RegistrationOptions(hilum="loose").validated()
     result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                                RegistrationOptions(mesh_size_mm=3.0, fine="hyperelastic", hilum="deform",

@@ -434,6 +434,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "real_ct.md")
+    parser.add_argument("--fe-variant", action="append", default=[], metavar="ARGS",
+                        help="also run `lungfereg run ARGS` (e.g. '--hilum translate'; repeatable)")
     parser.add_argument("--append", action="store_true",
                         help="keep the rows of the report's .json for maps not run now (a long benchmark in parts)")
     args = parser.parse_args(argv)
@@ -449,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         bindir = find_niftyreg(venv) or build_niftyreg(venv)
     kept = json.loads(args.report.with_suffix(".json").read_text()) if args.append else []
     rows = [r for r in kept if r["map"] not in args.maps.split(",")]
+    earlier = {r["map"]: r for r in kept}  # with --skip-niftyreg --append a map keeps its reg_f3d rows (same pair)
     for name in args.maps.split(","):
         breathing = MAPS[name]
         n = list(MAPS).index(name)  # the seed of a map's noise does not depend on which maps run
@@ -464,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
                "ei_grid": list(g_ei.size), "ei_spacing": list(g_ei.spacing), "lung_voxels": int(mask.sum()),
                "truth_mean_J": float(strain_true["J"].mean()),
                "truth_max_u_mm": float(np.sqrt((u_true ** 2).sum(-1)).max())}
-        variants = {"lungfereg": ()} | ({"lungfereg --fit-hu-offset": ("--fit-hu-offset",)} if breathing.hu_offset else {})
+        variants = ({"lungfereg": ()} | ({"lungfereg --fit-hu-offset": ("--fit-hu-offset",)} if breathing.hu_offset else {})
+                    | {f"lungfereg {v}": tuple(shlex.split(v)) for v in args.fe_variant})
         for method, extra in variants.items():
             run, summary = run_lungfereg(paths, folder / ("fe" + "".join(extra)), logs, *extra)
             u, strain, covered = fe_fields(folder / ("fe" + "".join(extra)), mask)
@@ -484,18 +488,22 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name} reg_f3d {setting}: {run['time_s']:.0f} s, {run['peak_gb']:.2f} GB, r(zz) "
                   f"{row[f'reg_f3d {setting}']['strain']['zz']['r']:.3f}, u rms "
                   f"{row[f'reg_f3d {setting}']['displacement_rms_mm']:.3f}", flush=True)
+        if bindir is None and name in earlier:
+            row |= {m: dict(v, earlier_run=True) for m, v in earlier[name].items() if m.startswith("reg_f3d")}
         rows.append(row)
         write_report(args, rows, bindir)
     return 0
 
 
 def write_report(args, rows: list[dict], bindir: Path | None) -> None:
-    methods = [m for m in ("lungfereg", "lungfereg --fit-hu-offset", "reg_f3d default", "reg_f3d lung")
-               if any(m in r for r in rows)]
+    ours = dict.fromkeys(m for r in rows for m in r if m.startswith("lungfereg"))  # in the order run
+    methods = [*ours, *(m for m in ("reg_f3d default", "reg_f3d lung") if any(m in r for r in rows))]
     lines = [f"# The image step on a real clinical CT (POPI) with known breathing maps{' at ' + str(args.slice_mm) + ' mm slices' if args.slice_mm else ''}",
              "", f"- date: {datetime.date.today()}", *machine_info.report_lines("real_ct.py")[1:],
              *[f"- command: `{c}`" for c in dict.fromkeys(r.get("benchmark_command", "") for r in rows) if c],
-             f"- NiftyReg: {bindir or 'not run'}; lung settings `{' '.join(NIFTYREG_LUNG)}`; `-omp {args.threads}`",
+             f"- NiftyReg: {bindir or 'not run now'}; lung settings `{' '.join(NIFTYREG_LUNG)}`; `-omp {args.threads}`"
+             + ("; reg_f3d rows marked * are kept from an earlier run on the same pair (`--append --skip-niftyreg`)"
+                if any(r.get(m, {}).get("earlier_run") for r in rows for m in r if m.startswith("reg_f3d")) else ""),
              "- scored inside the EE lung against the truth; surface: Hausdorff % of the EE lung height; r '–': the "
              "map's true component is 0 everywhere (r undefined)",
              "", "| map | method | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | RMS(ε_zz) | RMS(J) | u RMS (mm) | HD real % | HD whole % | inverted | time (s) | peak (GB) |",
@@ -507,7 +515,7 @@ def write_report(args, rows: list[dict], bindir: Path | None) -> None:
             s = r[m]
             rs = " | ".join("–" if not np.isfinite(s["strain"][c]["r"]) else f"{s['strain'][c]['r']:.3f}"
                             for c in TENSOR_COMPONENTS)
-            lines.append(f"| {r['map']} | {m} | {rs} | {s['strain']['zz']['rms']:.4f} | {s['rms_J']:.4f} | "
+            lines.append(f"| {r['map']} | {m}{'*' if s.get('earlier_run') else ''} | {rs} | {s['strain']['zz']['rms']:.4f} | {s['rms_J']:.4f} | "
                          f"{s['displacement_rms_mm']:.3f} | {s['surface']['hausdorff_percent_real']:.2f} | "
                          f"{s['surface']['hausdorff_percent_whole']:.2f} | {s.get('inverted_elements', 'n/a')} | "
                          f"{s['time_s']:.0f} | {s['peak_gb']:.2f} |")
