@@ -15,7 +15,8 @@ Usage: ``.venv/bin/python benchmarks/validate_landmarks.py [--data ../shared/dat
 [--mesher stuffing|gmsh --surface-mesh-size MM --far-power P] [--out DIR] [--reuse] [--report PATH.md]``.
 Writes benchmarks/results/validate_landmarks.md and .json (``--report``: elsewhere), after every fit
 (marked partial until the last). Run in parts (e.g. one process per case on several cores), then
-``--merge PART.json ...`` writes one report of their cases (the same options required).
+``--merge PART.json ...`` writes one report of their cases (the same options required; marked
+partial if a part is).
 """
 
 from __future__ import annotations
@@ -148,18 +149,16 @@ def main() -> int:
 
 
 def merge_records(paths: list[Path], report: Path) -> int:
-    """One report of the cases of several records (runs in parts) of the same options."""
+    """One report of the cases of several records (runs in parts) of the same options, partial if
+    one of them is."""
     records = [json.loads(path.read_text()) for path in paths]
     if any(r["options"] != records[0]["options"] for r in records):
         raise SystemExit("--merge: the records were run with different options: "
                          + "; ".join(f"{p}: {r['options']}" for p, r in zip(paths, records)))
-    if any(r.get("partial") for r in records):
-        raise SystemExit("--merge: " + ", ".join(str(p) for p, r in zip(paths, records) if r.get("partial"))
-                         + " did not finish (partial)")
     merged = dict(records[0], command="; ".join(r["command"] for r in records), cases={})
     for r in records:
         merged["cases"].update(r["cases"])
-    write_report(merged, report)
+    write_report(merged, report, partial=any(r.get("partial") for r in records))  # a part stopped early: said so
     return 0
 
 
@@ -168,7 +167,8 @@ def write_report(record: dict, path: Path, partial: bool = False) -> None:
     run has not finished (said in both)."""
     record["partial"] = partial
     lines = [f"# Landmark constraints, held-out TRE ({record['date']})", "",
-             *(["**Partial: the run has not finished; these are the fits done so far.**", ""] if partial else []),
+             *(["**Partial: the run (or a part of it) did not finish; these are the fits it did.**", ""]
+               if partial else []),
              f"`{record['command']}`", "", f"machine: {record['machine']}", "", f"options: {record['options']}", "",
              "Mean TRE (mm) over the landmarks NOT used in the fit, mean over seeds; HD: Hausdorff distance of the "
              "constrained fit (unconstrained in brackets).", "",
