@@ -156,8 +156,13 @@ def merge_records(paths: list[Path], report: Path) -> int:
         raise SystemExit("--merge: the records were run with different options: "
                          + "; ".join(f"{p}: {r['options']}" for p, r in zip(paths, records)))
     merged = dict(records[0], command="; ".join(r["command"] for r in records), cases={})
-    for r in records:
-        merged["cases"].update(r["cases"])
+    for r in records:  # a case run in several parts keeps every part's fits (one per count and seed)
+        for case, data in r["cases"].items():
+            if case not in merged["cases"]:
+                merged["cases"][case] = dict(data, rows=list(data["rows"]))
+                continue
+            done = {(row["n"], row["seed"]) for row in merged["cases"][case]["rows"]}
+            merged["cases"][case]["rows"] += [row for row in data["rows"] if (row["n"], row["seed"]) not in done]
     write_report(merged, report, partial=any(r.get("partial") for r in records))  # a part stopped early: said so
     return 0
 
