@@ -69,7 +69,9 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     report: SimpleITK and VTK release the GIL while they compress, which is most of the output
     time on a clinical grid (18 volumes of 86 M voxels: 16 s in one thread), and the report is
     matplotlib's Python. Phantom outputs: 2.4 -> 1.7 s (median of 4) against the meshes written
-    first and the report after the volumes."""
+    first and the report after the volumes. The displacement volume is written first, alone: with
+    its SimpleITK copy it is six scalar volumes' worth, and beside the other writers and the report
+    it set the run's peak (a 512 x 512 x 600 grid: 8.4 GB)."""
     from . import report
 
     folder = Path(folder)
@@ -78,9 +80,13 @@ def write_run_outputs(result: RegistrationResult, folder: Path, figure_extras: d
     def write_volume(name: str, build: Callable[[], np.ndarray], is_vector: bool) -> None:
         write_image(folder / name, build(), geometry, is_vector=is_vector)
 
+    volumes = _volumes(result)
+    for volume in (v for v in volumes if v[2]):  # the displacement (3 components and their copy) alone: the peak
+        write_volume(*volume)
+    scalars = [v for v in volumes if not v[2]]
     with ThreadPoolExecutor(max_workers=thread_budget(VOLUME_WRITERS), thread_name_prefix="lungfereg-writer") as pool:
         pending = [pool.submit(_write_meshes, result, folder, export_suffixes)]
-        pending += [pool.submit(write_volume, *volume) for volume in _volumes(result)]
+        pending += [pool.submit(write_volume, *volume) for volume in scalars]
         try:
             background = partial(read_image_box, ct) if isinstance(ct, (str, os.PathLike)) else ct
             report.write_report(result, folder / "report.png", extras=figure_extras, ct=background)
