@@ -16,7 +16,7 @@ Usage: ``.venv/bin/python benchmarks/validate_landmarks.py [--data ../shared/dat
 Writes benchmarks/results/validate_landmarks.md and .json (``--report``: elsewhere), after every fit
 (marked partial until the last). Run in parts (e.g. one process per case on several cores), then
 ``--merge PART.json ...`` writes one report of their cases (the same options required; marked
-partial if a part is).
+partial unless every case has every count with every seed).
 """
 
 from __future__ import annotations
@@ -149,8 +149,8 @@ def main() -> int:
 
 
 def merge_records(paths: list[Path], report: Path) -> int:
-    """One report of the cases of several records (runs in parts) of the same options, partial if
-    one of them is."""
+    """One report of the cases of several records (runs in parts) of the same options, partial
+    unless every case has every count with every seed."""
     records = [json.loads(path.read_text()) for path in paths]
     if any(r["options"] != records[0]["options"] for r in records):
         raise SystemExit("--merge: the records were run with different options: "
@@ -163,7 +163,13 @@ def merge_records(paths: list[Path], report: Path) -> int:
                 continue
             done = {(row["n"], row["seed"]) for row in merged["cases"][case]["rows"]}
             merged["cases"][case]["rows"] += [row for row in data["rows"] if (row["n"], row["seed"]) not in done]
-    write_report(merged, report, partial=any(r.get("partial") for r in records))  # a part stopped early: said so
+    # complete when every case has every count with every seed of the parts (a part may be stopped early
+    # once another part has run its remaining fits); else the report says it is partial
+    counts = {row["n"] for data in merged["cases"].values() for row in data["rows"]}
+    seeds = {row["seed"] for data in merged["cases"].values() for row in data["rows"]}
+    complete = all({(row["n"], row["seed"]) for row in data["rows"]} >= {(n, s) for n in counts for s in seeds}
+                   for data in merged["cases"].values())
+    write_report(merged, report, partial=not complete)
     return 0
 
 
