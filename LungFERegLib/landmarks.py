@@ -264,9 +264,9 @@ def landmark_term(mesh: TetMesh, placed: PlacedLandmarks, stiffness_mn_per_mm: f
     (per axis). radius_mm 0: the displacement interpolated at X_l itself; R > 0: the Gaussian-
     weighted mean displacement of the tissue of its lung within 2 R of X_l (each node weighted by
     exp(-d^2 / 2R^2) times its share of the volume, a quarter of its tets'), so that a landmark says
-    how the tissue around it moves, not only the point. Its Hessian couples
-    every pair of a neighbourhood's dofs (30 landmarks on the COPD meshes: 57-98 M entries), so the
-    solvers take it as a ``fem.LowRank``, never formed."""
+    how the tissue around it moves, not only the point. Its Hessian couples every pair of a
+    neighbourhood's dofs (30 landmarks on the COPD meshes: 57-98 M entries), so the solvers take it
+    as a ``fem.LowRank``, never formed."""
     from .fit.terms import node_mean_targets, point_targets
 
     used = placed.used
