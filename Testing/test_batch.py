@@ -389,19 +389,37 @@ def test_ctrl_c_on_an_existing_cluster_cancels_and_leaves_no_complete_looking_fo
 
     import distributed
 
+    import logging
+
+    acknowledged = threading.Event()  # the batch logged "interrupted: cancelling": it took the Ctrl-C
+
+    class Acknowledgement(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if record.getMessage().startswith("interrupted: cancelling"):
+                acknowledged.set()
+
     def interrupt_when_running() -> None:
         end = time.monotonic() + 120
         while time.monotonic() < end and not list(cohort["out"].glob(".*.partial-*")):
             time.sleep(0.01)
-        _thread.interrupt_main()
+        # press Ctrl-C again until the batch takes it: in a full suite run one simulated interrupt
+        # (no real signal) was sometimes lost, and the batch then finished (3 of 4 runs on 2026-12-24)
+        while not acknowledged.is_set() and time.monotonic() < end and list(cohort["out"].glob(".*.partial-*")):
+            _thread.interrupt_main()
+            acknowledged.wait(0.5)
 
+    handler = Acknowledgement(level=logging.WARNING)
+    logging.getLogger("LungFERegLib.batch").addHandler(handler)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as local, \
             distributed.Client(local) as client:
         scheduler_file = tmp_path / "scheduler.json"
         client.write_scheduler_file(str(scheduler_file))
         threading.Thread(target=interrupt_when_running, daemon=True).start()
-        status = cli.main(["batch", str(cohort["manifest"]), "--out", str(cohort["out"]), *RUN_OPTIONS,
-                           "--scheduler-file", str(scheduler_file)])
+        try:
+            status = cli.main(["batch", str(cohort["manifest"]), "--out", str(cohort["out"]), *RUN_OPTIONS,
+                               "--scheduler-file", str(scheduler_file)])
+        finally:
+            logging.getLogger("LungFERegLib.batch").removeHandler(handler)
         assert status == 130 and "--resume" in capsys.readouterr().err
         assert not (cohort["out"] / "batch_summary.csv").exists()
         for folder in cohort["out"].iterdir():
