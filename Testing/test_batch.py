@@ -408,8 +408,13 @@ def test_ctrl_c_on_an_existing_cluster_cancels_and_leaves_no_complete_looking_fo
             _thread.interrupt_main()
             acknowledged.wait(0.5)
 
+    import signal
+
     handler = Acknowledgement(level=logging.WARNING)
     logging.getLogger("LungFERegLib.batch").addHandler(handler)
+    # _thread.interrupt_main does nothing while SIGINT is not handled by Python (SIG_DFL, as a
+    # library may leave it): give it Python's own handler for the test
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as local, \
             distributed.Client(local) as client:
         scheduler_file = tmp_path / "scheduler.json"
@@ -420,6 +425,7 @@ def test_ctrl_c_on_an_existing_cluster_cancels_and_leaves_no_complete_looking_fo
                                "--scheduler-file", str(scheduler_file)])
         finally:
             logging.getLogger("LungFERegLib.batch").removeHandler(handler)
+            signal.signal(signal.SIGINT, previous_handler)
         assert status == 130 and "--resume" in capsys.readouterr().err
         assert not (cohort["out"] / "batch_summary.csv").exists()
         for folder in cohort["out"].iterdir():
