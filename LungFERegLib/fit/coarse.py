@@ -175,13 +175,21 @@ def translation_modes(mesh: TetMesh) -> tuple[list[str], np.ndarray]:
 def _split_shifts(result: FitResult, shift_names: list[str], earlier: dict | None = None) -> FitResult:
     """Move the fitted shift magnitudes (mm) out of ``result.magnitudes`` (kPa) into
     ``result.info["hilum_shift_mm"]`` = {lung: [x, y, z]}, added to ``earlier`` shifts."""
-    shifts = {name: result.magnitudes.pop(name) for name in shift_names}
-    total = {lung: list(values) for lung, values in (earlier or {}).items()}
-    for name, value in shifts.items():
+    by_lung: dict[str, np.ndarray] = {}
+    for name in shift_names:
         lung, axis = name.split("/shift_")
-        total.setdefault(lung, [0.0, 0.0, 0.0])["xyz".index(axis)] += value
-    result.info["hilum_shift_mm"] = total
+        by_lung.setdefault(lung, np.zeros(3))["xyz".index(axis)] += result.magnitudes.pop(name)
+    result.info["hilum_shift_mm"] = added_shifts(earlier, by_lung)
     return result
+
+
+def added_shifts(earlier: dict | None, shifts: dict[str, np.ndarray]) -> dict[str, list[float]]:
+    """``hilum_shift_mm`` {lung: [x, y, z]} (LPS mm): the ``earlier`` shifts plus ``shifts``
+    {lung: (3,)}, a lung in either."""
+    total = {lung: list(values) for lung, values in (earlier or {}).items()}
+    for lung, shift in shifts.items():
+        total[lung] = (np.asarray(total.get(lung, np.zeros(3)), dtype=float) + shift).tolist()
+    return total
 
 
 def unit_solutions(solver, patterns: list[LoadPattern], n_nodes: int) -> np.ndarray:

@@ -58,6 +58,7 @@ from ..io import InputError
 from ..mesh import TetMesh, node_components, tet_signed_volumes
 from ..progress import Progress
 from ..resample import locate_inside
+from .coarse import added_shifts
 from .image_mismatch import (
     ImageMismatch,
     _lung_depth,
@@ -473,9 +474,7 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
     if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
         moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
         info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
-        total = {lung: list(shift) for lung, shift in previous.info.get("hilum_shift_mm", {}).items()}
-        for label, t in zip(lungs, moved):
-            total[f"lung{label}"] = (np.asarray(total.get(f"lung{label}", np.zeros(3))) + t).tolist()
-        info["hilum_shift_mm"] = total
+        info["hilum_shift_mm"] = added_shifts(previous.info.get("hilum_shift_mm"),
+                                              {f"lung{label}": t for label, t in zip(lungs, moved)})
     warn_about_calibration(info["ei_offset_suggested_HU"], options.fit_offset)
     return FitResult(u, {}, total, surface_plane_rms(u, surf, target, tree), history, info)
