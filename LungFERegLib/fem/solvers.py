@@ -117,10 +117,11 @@ class _Woodbury:
     solve), Z = M V' (N, c) and S = W^-1 + V Z (c, c): the Woodbury identity, c + 1 solves with
     A's factor where the sum's factor would fill with V' W V's dense blocks."""
 
-    def __init__(self, apply, factor: sp.csr_matrix, weights: np.ndarray) -> None:
+    def __init__(self, apply, term: LowRank) -> None:
+        factor = term.factor
         self._apply, self._factor = apply, factor
         self._Z = apply(factor.T.toarray()) if factor.shape[0] else np.zeros((factor.shape[1], 0))
-        capacitance = np.diag(1.0 / weights) + factor @ self._Z
+        capacitance = np.diag(1.0 / term.weights) + factor @ self._Z
         self._capacitance = la.cho_factor(0.5 * (capacitance + capacitance.T))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
@@ -226,7 +227,7 @@ class LinearSolver:
     def _set_up(self, A: sp.csr_matrix, fixed: np.ndarray, progress: Progress = None) -> None:
         self._A_ff = A[self.free_dofs][:, self.free_dofs].tocsr()
         self._A_fc = A[self.free_dofs][:, self.fixed_dofs].tocsr()
-        self._update = None  # the low-rank term for this factor (a _Woodbury; AMG: V on its dofs), at the first solve
+        self._woodbury = None  # a direct factor's low-rank update (_Woodbury), made at its first solve
         start = time.perf_counter()
         if progress is not None:
             progress(0.0, f"setting up {self.backend} solver ({self.n_free} free dofs)")
@@ -295,6 +296,7 @@ class LinearSolver:
             self._padded = True
         self._amg, self._preconditioner = amg_preconditioner(system, B, kind=self.amg_kind)
         self._amg_system = system.tocsr()
+        self._amg_term = self._term_on_free_dofs(self._padded) if self._beside else None  # on the system's dofs
 
     @property
     def n_free(self) -> int:
@@ -334,10 +336,19 @@ class LinearSolver:
             return self._solve_amg(b)
         if not self._beside:
             return self._solve_direct(b)
-        if self._update is None:
-            self._update = _Woodbury(self._solve_direct, self.low_rank.factor[:, self.free_dofs].tocsr(),
-                                       self.low_rank.weights)
-        return self._update.solve(b)
+        if self._woodbury is None:
+            self._woodbury = _Woodbury(self._solve_direct, self._term_on_free_dofs(padded=False))
+        return self._woodbury.solve(b)
+
+    def _term_on_free_dofs(self, padded: bool) -> LowRank:
+        """The low-rank term on the free dofs (n_free), or with padded on every dof with the fixed
+        dofs' columns left out (the AMG system of partly fixed nodes)."""
+        factor = self.low_rank.factor.tocsc()
+        if padded:
+            keep = np.zeros(self.n_dofs)
+            keep[self.free_dofs] = 1.0
+            return LowRank((factor @ sp.diags(keep)).tocsr(), self.low_rank.weights)
+        return LowRank(factor[:, self.free_dofs].tocsr(), self.low_rank.weights)
 
     def _solve_direct(self, b: np.ndarray) -> np.ndarray:
         x = self._lu.solve(b)
@@ -395,18 +406,8 @@ class LinearSolver:
         updated by the Woodbury identity, which costs one cycle per row of V: 90 and 450)."""
         if not self._beside:
             return self._amg_system, self._preconditioner
-        if self._update is None:  # V on the AMG system's dofs
-            factor = self.low_rank.factor.tocsc()
-            if self._padded:  # full size: the fixed dofs' columns left out
-                keep = np.zeros(self.n_dofs, dtype=bool)
-                keep[self.free_dofs] = True
-                self._update = (factor @ sp.diags(keep.astype(float))).tocsr()
-            else:
-                self._update = factor[:, self.free_dofs].tocsr()
-        factor, weights, matrix = self._update, self.low_rank.weights, self._amg_system
-        size = matrix.shape[0]
-        system = spla.LinearOperator((size, size), dtype=float,
-                                     matvec=lambda x: matrix @ x + factor.T @ (weights * (factor @ x)))
+        matrix, term = self._amg_system, self._amg_term
+        system = spla.LinearOperator(matrix.shape, dtype=float, matvec=lambda x: matrix @ x + term.times(x))
         return system, self._preconditioner
 
 
