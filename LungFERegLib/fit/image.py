@@ -375,11 +375,11 @@ def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, pr
         weighted = g_matrix.multiply(robust[:, None]).tocsr()
         rhs = regularisers.rhs(-(weighted.T @ state.residual), u, springs)
         if iteration == 0:  # one factorisation per level; later iterations reuse it (modified GN)
-            system = regularisers.matrix(g_matrix.T @ weighted, springs)
+            system, low_rank = regularisers.matrix(g_matrix.T @ weighted, springs), regularisers.low_rank
             level_solver, nodal_solver = _level_solver(system, basis, controls, nodal_solver, fixed_dofs,
-                                                       problem.solver.method, mesh.points, regularisers.low_rank)
+                                                       problem.solver.method, mesh.points, low_rank)
             # the offset's row and column of the Gauss-Newton matrix (d r / d offset = J per voxel), frozen likewise
-            border = _Bordered.of(level_solver, system, regularisers.low_rank, translations,
+            border = _Bordered.of(level_solver, system, low_rank, translations,
                                   weighted.T @ state.volume_ratio if fit_offset else None,
                                   float(np.sum(robust * state.volume_ratio**2)) if fit_offset else 0.0)
         shift = 0.0
