@@ -42,7 +42,7 @@ import machine_info  # noqa: E402
 from validate_real import fe_mapping, inside_mask, landmarks_world  # noqa: E402
 
 from LungFERegLib import runner  # noqa: E402
-from LungFERegLib.io import InputError, read_mask  # noqa: E402
+from LungFERegLib.io import InputError, atomic_file, read_mask  # noqa: E402
 from LungFERegLib.landmarks import DEFAULT_LANDMARK_WEIGHT  # noqa: E402
 from LungFERegLib.pipeline import RegistrationOptions  # noqa: E402
 
@@ -208,9 +208,8 @@ def write_report(record: dict, path: Path, partial: bool = False) -> None:
     lines += ["", f"The FE fit is below the spline in {wins} of {total} fits."]
     path.parent.mkdir(parents=True, exist_ok=True)
     for target, text in ((path, "\n".join(lines) + "\n"), (path.with_suffix(".json"), json.dumps(record, indent=1))):
-        part = target.with_name(target.name + ".part")  # whole files only: written beside, then renamed
-        part.write_text(text)
-        part.replace(target)
+        with atomic_file(target) as tmp:  # whole files only
+            Path(tmp).write_text(text)
     if not partial:
         print("\n".join(lines))
 
