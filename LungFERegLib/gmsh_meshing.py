@@ -7,11 +7,12 @@ at the boundary: here the surface is the zero set of the mask's smoothed level s
 stuffing mesher), contoured with triangles of the surface size and kept as gmsh's boundary mesh;
 gmsh's HXT Delaunay mesher (Marot, Pellerin & Remacle 2019) fills the inside with a size that
 grows linearly from the surface size at the boundary to the interior size at a depth of
-``GRADING_DEPTH`` interior sizes, and gmsh's Netgen optimiser improves the worst tets. Unlike
-the stuffing mesher there is no angle guarantee: on the real lungs the worst tet is 8-11.5
-degrees, with at most 2 of ~180 k below 10; ``meshing.mesh_mask`` then moves the interior nodes
-of those (``meshing.relax_slivers``): 10.5-11.5 degrees on the EE masks of N25 and COPD 1-3 at the
-default sizes, 10.3-12.3 with a 2.3 mm surface.
+``GRADING_DEPTH`` interior sizes. Unlike the stuffing mesher there is no angle guarantee: the
+interior nodes of tets below ``MIN_ANGLE_DEG`` are moved (``meshing.relax_slivers``), and only
+where that leaves one below the bar does gmsh's Netgen optimiser run (it swaps and splits, which
+the relaxation cannot, but it costs 10-13 s on ~180 k tets): on the EE masks of COPD 1-3 at the
+default sizes HXT and the relaxation reach 10.2-10.8 degrees in 4.5-4.8 s, on N25 three tets stay
+at 4.7 degrees and the optimiser then brings them to 10.5.
 
 gmsh (https://gmsh.info, PyPI package ``gmsh``) is GPL-2+; LungFEReg is BSD and does not depend on
 it: it is imported only when this backend is asked for.
@@ -31,6 +32,7 @@ from . import masks, surfaces
 from .geometry import ImageGeometry
 from .io import InputError
 from .mesh import TetMesh, node_components, tet_signed_volumes
+from .meshing import dihedral_angles_deg, relax_slivers
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +43,14 @@ GRADING_DEPTH = 3.0
 #: one thread: with more, HXT's result depends on the thread timing (172 738 or 172 835 tets for
 #: the same COPD 1 mask); with one it is reproducible, for 10 % more meshing time.
 ALGORITHM_3D = 10
-#: Then one pass of gmsh's Netgen optimiser: worst dihedral angle on the EE masks of N25 / COPD 1-3
-#: 10.5 / 10.0 / 11.5 / 8.3 degrees with 0 / 1 / 0 / 2 tets below 10 (HXT alone: 4.7 / 9.7 / 9.5 /
-#: 9.4 with 9 / 3 / 2 / 2), for about 13 s more (5-6 s -> 16-20 s for 160-190 k tets). What stays
-#: below 10 degrees has a boundary edge: a surface crease the optimiser may not move.
+#: The bar on the smallest dihedral angle (degrees) that the mesh must clear.
+MIN_ANGLE_DEG = 10.0
+#: The optimiser run when HXT and ``meshing.relax_slivers`` leave a tet below ``MIN_ANGLE_DEG``:
+#: one pass of gmsh's Netgen optimiser. Run on every mesh (before 2026-12-24) it gave worst angles
+#: on the EE masks of N25 / COPD 1-3 of 10.5 / 10.0 / 11.5 / 8.3 degrees with 0 / 1 / 0 / 2 tets
+#: below 10 (HXT alone: 4.7 / 9.7 / 9.5 / 9.4 with 9 / 3 / 2 / 2), for 10-13 s more (4.5-4.8 s ->
+#: 15-18 s for 160-190 k tets). What stays below 10 degrees has a boundary edge: a surface crease
+#: the optimiser may not move.
 OPTIMISER = "Netgen"
 
 
@@ -92,7 +98,8 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     ``meshing.mesher_sizes`` defaults it to surface_size_mm. Less keeps thinner wedges, whose
     tets the fine steps fold: on COPD 1 (with a blurred-mask surface) sigma = 1.5 mm made springs
     stop at the coarse fit, HD 10.5 %, where 3 mm reached 8.3 %.
-    Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes.
+    Returns a TetMesh (LPS mm; boundary nodes on the smoothed isosurface), only used nodes, its
+    tets relaxed (and optimised where needed) to clear ``MIN_ANGLE_DEG`` where they can.
     Raises InputError when gmsh is missing or a surface cannot be meshed.
     """
     if not (np.isfinite(surface_size_mm) and 0 < surface_size_mm <= size_mm):
@@ -139,16 +146,29 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
                             ("Mesh.Optimize", 1), ("General.NumThreads", 1)):
             gmsh.option.setNumber(name, value)
         gmsh.model.mesh.generate(3)
-        report(0.7, "gmsh: optimising the tets")
-        gmsh.model.mesh.optimize(OPTIMISER)
-        node_tags, coordinates, _ = gmsh.model.mesh.getNodes()
-        _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
+        report(0.7, "relaxing the worst tets")
+        mesh = relax_slivers(_gmsh_tets(gmsh), MIN_ANGLE_DEG)
+        worst = float(dihedral_angles_deg(mesh.points, mesh.tets).min())
+        if worst < MIN_ANGLE_DEG:
+            log.info("gmsh: the worst tet is %.2f degrees after relaxing: running gmsh's %s optimiser", worst,
+                     OPTIMISER)
+            report(0.75, f"gmsh: optimising the tets ({OPTIMISER})")
+            gmsh.model.mesh.optimize(OPTIMISER)
+            mesh = relax_slivers(_gmsh_tets(gmsh), MIN_ANGLE_DEG)
     except Exception as error:  # gmsh raises plain Exception with its own message
         raise InputError(f"gmsh could not mesh the lung surface ({error}); try a larger --surface-mesh-size "
                          "or the default mesher") from None
     finally:
         gmsh.finalize()
-    report(0.95, "gmsh: collecting the mesh")
+    log.info("gmsh: %d tets, %d nodes (surface %.3g mm, interior %.3g mm)", mesh.n_tets, mesh.n_nodes,
+             surface_size_mm, size_mm)
+    return mesh
+
+
+def _gmsh_tets(gmsh) -> TetMesh:
+    """The tets of gmsh's current model as a TetMesh (LPS mm, only used nodes, positively oriented)."""
+    node_tags, coordinates, _ = gmsh.model.mesh.getNodes()
+    _, tet_nodes = gmsh.model.mesh.getElementsByType(4)
     points = np.zeros((int(node_tags.max()) + 1, 3))
     points[node_tags.astype(np.int64)] = coordinates.reshape(-1, 3)
     used, tets = np.unique(tet_nodes.astype(np.int64), return_inverse=True)
@@ -156,6 +176,4 @@ def graded_mesh(component_masks: list[np.ndarray], geometry: ImageGeometry, size
     points = points[used]
     flip = tet_signed_volumes(points, tets) < 0
     tets[flip] = tets[flip][:, [0, 2, 1, 3]]
-    log.info("gmsh: %d tets, %d nodes (surface %.3g mm, interior %.3g mm)", len(tets), len(points),
-             surface_size_mm, size_mm)
     return TetMesh(points, tets)

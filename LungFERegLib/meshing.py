@@ -533,8 +533,8 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     gmsh, of the level set whose zero set is the boundary, default the surface size).
     mesher: one of ``MESHERS``: "stuffing" (uniform lattice, this module) or "gmsh" (graded:
     boundary triangles of ``surface_size_mm``, default h / 3, growing to h inside;
-    ``gmsh_meshing``, needs the optional gmsh package; its tets below 10 degrees are then improved
-    by ``relax_slivers``).
+    ``gmsh_meshing``, needs the optional gmsh package; its tets below 10 degrees are improved by
+    ``relax_slivers`` and, where that is not enough, gmsh's optimiser).
     Returns a TetMesh in LPS mm.
     """
     report = progress or (lambda fraction, message: None)
@@ -548,9 +548,8 @@ def mesh_mask(mask: np.ndarray, geometry: ImageGeometry, size_mm: float | None =
     if mesher == "gmsh":
         from .gmsh_meshing import graded_mesh
 
-        graded = graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
-                             smoothing_mm=sigma, progress=progress)
-        return relax_slivers(graded)  # gmsh has no angle guarantee
+        return graded_mesh([labels == part for part in range(1, n_parts + 1)], geometry, h, surface,
+                           smoothing_mm=sigma, progress=progress)  # its slivers relaxed there
     points, tets, offset = [], [], 0
     for part in range(1, n_parts + 1):
         start = (part - 1) / n_parts

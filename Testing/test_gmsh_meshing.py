@@ -165,3 +165,28 @@ def test_a_piece_cut_off_by_smoothing_is_meshed_on_its_own_and_a_speck_is_droppe
         mesh = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
         assert node_components(mesh.n_nodes, mesh.tets)[0] == pieces
         assert (tet_signed_volumes(mesh.points, mesh.tets) > 0).all()
+
+
+def test_gmsh_optimiser_runs_only_where_the_relaxed_mesh_misses_the_angle_bar(monkeypatch, caplog):
+    """HXT and the sliver relaxation clear 10 degrees on a smooth ellipsoid without gmsh's
+    optimiser; with a bar they cannot clear, the optimiser runs and the mesh stays a valid one of
+    the same volume, with no tet worse than the unoptimised mesh's worst."""
+    _gmsh_or_skip()
+    from LungFERegLib import gmsh_meshing
+
+    axes = np.array([18.0, 14.0, 11.0])
+    mask, g = ellipsoid_mask(axes, (0.8, 1.1, 1.6), OBLIQUE)
+    with caplog.at_level("INFO", logger="LungFERegLib.gmsh_meshing"):
+        plain = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
+    assert "optimiser" not in caplog.text
+    assert meshing.mesh_quality(plain).min_dihedral_deg > gmsh_meshing.MIN_ANGLE_DEG
+    caplog.clear()
+    monkeypatch.setattr(gmsh_meshing, "MIN_ANGLE_DEG", 60.0)  # no tet mesh reaches it
+    with caplog.at_level("INFO", logger="LungFERegLib.gmsh_meshing"):
+        optimised = meshing.mesh_mask(mask, g, size_mm=6.0, mesher="gmsh", surface_size_mm=2.0)
+    assert "running gmsh's Netgen optimiser" in caplog.text
+    assert not (optimised.n_tets == plain.n_tets and np.array_equal(optimised.points, plain.points))
+    quality = meshing.mesh_quality(optimised)
+    assert quality.inverted_elements == 0 and boundary_is_closed_manifold(optimised.tets)
+    assert quality.volume_mm3 == pytest.approx(meshing.mesh_quality(plain).volume_mm3, rel=1e-3)
+    assert quality.min_dihedral_deg >= meshing.mesh_quality(plain).min_dihedral_deg - 1e-9
