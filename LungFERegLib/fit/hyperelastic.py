@@ -58,9 +58,11 @@ log = logging.getLogger(__name__)
 HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
-#: iterations in a row without it end the fit
-HYPERELASTIC_TOLERANCE = 1e-3
-HYPERELASTIC_PATIENCE = 4
+#: iterations in a row without it end the fit (3e-3 and 3 since 2026-12-24, 1e-3 and 4 before: the
+#: real masks' fits stop 1-7 Newton steps earlier with the same surface and TRE; benchmarks/README.md,
+#: *When the hyperelastic fit stops*)
+HYPERELASTIC_TOLERANCE = 3e-3
+HYPERELASTIC_PATIENCE = 3
 #: with a released hilum, the stiffness of the tethers holding the hilum nodes near their coarse
 #: positions, relative to the surface springs' (0.1 and 0.01 fitted COPD 1 alike: the springs lead)
 HILUM_TETHER = 0.1
