@@ -153,6 +153,7 @@ class FineMethod(enum.Enum):
     AUTO = "auto"
     PRESSURE_FIELD = "pressure-field"
     IMAGE = "image"
+    DISTANCE = "distance"
     SPRINGS = "springs"
     HYPERELASTIC = "hyperelastic"
     DISPLACEMENT = "displacement"

@@ -58,10 +58,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nu", type=float, default=0.3, metavar="NU",
                    help="Poisson's ratio, < 0.5 (default 0.3: compressible parenchyma)")
     p.add_argument("--fine", choices=FINE_METHODS, default="auto",
-                   help="fine step after the coarse load fit: image (needs --ct and --ct-ei), pressure-field, "
-                        "springs, hyperelastic (two-way springs on the neo-Hookean model: the closest surface "
-                        "fit, never inverts an element, slower), displacement (the paper's) or none; default "
-                        "auto = image when both CTs are given, else hyperelastic with landmarks, else pressure-field")
+                   help="fine step after the coarse load fit: image (needs --ct and --ct-ei), distance (the "
+                        "image step on the masks' signed distances: masks only, the closest interior of the "
+                        "masks-only steps), pressure-field, springs, hyperelastic (two-way springs on the "
+                        "neo-Hookean model: the closest surface fit, never inverts an element, slower), "
+                        "displacement (the paper's) or none; default auto = image when both CTs are given, else "
+                        "hyperelastic with landmarks, else pressure-field")
     p.add_argument("--material", choices=MATERIALS, default="linear",
                    help="linear (default): the fit's linear-elastic solution and stress; neo-hookean: keep the "
                         "fitted surface, re-solve the interior with a compressible neo-Hookean model (large "

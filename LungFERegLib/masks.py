@@ -250,3 +250,29 @@ def lung_level_set(mask: np.ndarray, geometry: ImageGeometry, smoothing_mm: floa
     out = np.full(mask.shape, margin_mm, dtype=np.float32)
     out[src] = phi[dst]
     return out
+
+
+#: The distance step's signed distances are clamped to +-this (mm): deeper than this the depth
+#: carries no shape the fit could match, and the EI scan's far field none either.
+DISTANCE_CLAMP_MM = 40.0
+
+
+def signed_distance_image(mask: np.ndarray, geometry: ImageGeometry, scale: float = 1.0,
+                          clamp_mm: float = DISTANCE_CLAMP_MM) -> np.ndarray:
+    """The image of the distance step (``--fine distance``): the unsmoothed signed distance (mm,
+    negative inside; ``lung_level_set``) of a mask (k, j, i) on ``geometry``, clamped to +-clamp_mm
+    and divided by ``scale`` (the EI lung's: the cube root of its volume over the EE lung's, so
+    that a uniformly expanded lung matches depth for depth). Where the mask touches a face of its
+    grid (cut by the field of view) it is continued beyond it by its border slice, so the depth
+    there is measured to the lung's surface, not to the scan's edge. Returns float32 (k, j, i), mm."""
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"the distance image's scale must be positive (got {scale})")
+    # a lung cut by a face of the grid goes on beyond it: the border slices are repeated outward by
+    # the clamp, so the cut face, the scan's edge, is not taken for the lung's surface
+    pad = np.ceil(clamp_mm / _spacing_kji(geometry)).astype(int) + 1
+    padded = np.pad(checked_mask(mask, geometry), [(n, n) for n in pad], mode="edge")
+    grid = ImageGeometry(tuple(int(n) for n in padded.shape[::-1]), geometry.spacing,
+                         tuple(geometry.index_to_lps(-pad[::-1][None].astype(float))[0]), geometry.direction)
+    phi = lung_level_set(padded, grid, 0.0, margin_mm=clamp_mm)
+    phi = phi[pad[0]:pad[0] + mask.shape[0], pad[1]:pad[1] + mask.shape[1], pad[2]:pad[2] + mask.shape[2]]
+    return (np.clip(phi, -clamp_mm, clamp_mm) / scale).astype(np.float32)

@@ -51,7 +51,16 @@ __all__ = ["Cancelled", "ProgressCallback", "FINE_METHODS", "HILUM_MODES", "MATE
 #: "hyperelastic": two-way sliding springs on the neo-Hookean model (fit.hyperelastic),
 #: which follow the EI surface into recesses without inverting an element; its interior is that
 #: model's equilibrium, so it always reports the neo-Hookean stress (--material is not read).
-FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image")
+#: "distance": the image step on the masks' own signed distances (``distance_images``): masks only,
+#: it asks each EE point to keep its depth below the pleura in proportion to the lung's size,
+#: regularised by the FE model as the image step is; with --hilum translate the lowest landmark
+#: error of any masks-only fit or registration measured on COPD 1 and 3, and on the phantoms the
+#: closest masks-only strain (README *Real lungs, masks only*).
+FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image", "distance")
+#: the distance step's weight of the elastic regulariser (``ImageOptions.alpha``; the image step's is
+#: 0.3), chosen on COPD 1 and 2 (0.03 / 0.1 / 0.3 / 1: mean TRE 10.72 / 10.75 / 10.91 / 11.23 mm; of the
+#: two that tie, the one that leans more on the model), COPD 3 held out
+DISTANCE_ALPHA = 0.1
 #: "fixed": the airways/hilum region has u = 0 (the paper's). "translate": each lung, its hilum
 #: with it, may also translate rigidly, fitted with the loads (fit.coarse.translation_modes) and
 #: refitted by the pressure field and the image step (with u, from the CTs); for scans whose
@@ -325,6 +334,8 @@ def _fine_options(options: RegistrationOptions):
         return DisplacementOptions()
     if fine == "image":
         return ImageOptions(fit_offset=options.fit_hu_offset, hilum_translation=options.hilum == "translate")
+    if fine == "distance":  # signed distances are no densities, and no scanner calibrates them
+        return ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum == "translate")
     return NoOptions()
 
 
@@ -567,9 +578,12 @@ def register(
     placed = None if landmarks is None else place_landmarks(mesh, landmarks, mesh.points[boundary_nodes], ei_points)
     stages.start("assembly")
     element_E, regional = _element_moduli(mesh, options, stiffness_labels, stiffness_geometry or ee_geometry)
-    images = (None if ee_ct is None or ei_ct is None else
-              ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
-                        lungs.ee_geometry))
+    if options.fine == "distance":
+        images = distance_images(lungs.ee_mask, lungs.ee_geometry, lungs.ei_mask, lungs.ei_geometry)
+    else:
+        images = (None if ee_ct is None or ei_ct is None else
+                  ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
+                            lungs.ee_geometry))
     problem = build_problem(mesh, boundary, target_surface(ei_points, ei_triangles, view=fit_ei_view), element_E,
                             options.poisson_ratio, meshed.size_mm, lung_height_mm=lungs.height_mm,
                             solver_method=options.solver,
@@ -580,7 +594,7 @@ def register(
     if placed is not None and placed.used.any():
         spring = options.landmark_weight * problem.mean_modulus_kpa * meshed.size_mm  # mN/mm per unit weight
         problem = replace(problem, terms=(landmark_term(mesh, placed, spring, radius),))
-        if options.material == "neo-hookean" and options.fine not in ("image", "hyperelastic"):
+        if options.material == "neo-hookean" and options.fine not in ("image", "distance", "hyperelastic"):
             log.warning("--material neo-hookean re-solves the interior from the fitted boundary, so the landmarks "
                         "act only through the boundary there; --fine hyperelastic keeps them in the interior")
     stages.start("coarse_fit")
@@ -656,7 +670,7 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
     if options.fine == "auto":
         masks_only = "hyperelastic" if landmarks else "pressure-field"
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else masks_only)
-    if options.hilum == "auto":  # the images show where the hilum went; masks alone do not
+    if options.hilum == "auto":  # the CTs show where the hilum went; masks alone (distances too) do not
         options = replace(options, hilum="translate" if options.fine == "image" else "fixed")
     if options.fine == "hyperelastic" and options.material != "neo-hookean":
         log.info("the hyperelastic fine step fits the neo-Hookean model, so its stress is reported")
@@ -674,6 +688,18 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
     return options
+
+
+def distance_images(ee_mask: np.ndarray, ee_geometry: ImageGeometry, ei_mask: np.ndarray,
+                    ei_geometry: ImageGeometry) -> ImagePair:
+    """The images of the distance step: the cleaned EE and EI lung masks (k, j, i) bool on their
+    LPS grids as their signed distances (``masks.signed_distance_image``), the EI one divided by
+    the cube root of the EI / EE volume ratio, so that the step asks each EE point to keep its
+    relative depth below the pleura: where a uniform expansion would put it. The EE mask picks the
+    voxels of the term."""
+    scale = (masks.mask_volume_mm3(ei_mask, ei_geometry) / masks.mask_volume_mm3(ee_mask, ee_geometry)) ** (1 / 3)
+    return ImagePair(masks.signed_distance_image(ee_mask, ee_geometry), ee_geometry,
+                     masks.signed_distance_image(ei_mask, ei_geometry, scale), ei_geometry, ee_mask, ee_geometry)
 
 
 @dataclass(frozen=True)
@@ -774,8 +800,8 @@ def _stress(mesh: TetMesh, u: np.ndarray, gradient: np.ndarray, element_strain: 
         raise InputError(f"{n_inverted} elements are inverted after the fit, where the neo-Hookean model is "
                          "undefined (J <= 0), so --allow-inverted cannot be combined with --material "
                          "neo-hookean: use --material linear, or --fine pressure-field or a larger --mesh-size")
-    if options.fine == "image":
-        material_info = {"interior": "the image step's displacement, kept; the stress is evaluated on it"}
+    if options.fine in ("image", "distance"):
+        material_info = {"interior": f"the {options.fine} step's displacement, kept; the stress is evaluated on it"}
     elif options.fine == "hyperelastic":
         material_info = {"interior": "the hyperelastic fit's neo-Hookean equilibrium"}
     else:

@@ -352,3 +352,105 @@ def test_iteration_counts_and_the_coarse_grid_are_checked():
     for spacing in (0.0, -3.0):
         with pytest.raises(ValueError, match="coarse_grid must be a positive"):
             fine_image(None, None, fit.ImageOptions(coarse_grid=spacing))
+
+
+# ----------------------------------------------------------------------------- the distance step
+
+@pytest.mark.parametrize("mass_preserving", [True, False])
+def test_image_mismatch_jacobian_matches_finite_differences(mass_preserving):
+    """d r / d u of the image residual, with the density change (r = J (I + 1000) - ref) and without
+    it (r = I - ref, the distance step's), against central differences of r on a jittered oblique
+    box with a linear image (whose trilinear samples and central-difference gradient are exact, so
+    the two must agree to round-off): the residual's own derivative, not a re-derivation."""
+    from LungFERegLib.fit.image_mismatch import ImageMismatch, interpolation_matrix
+    from LungFERegLib.resample import locate_inside
+
+    mesh = transformed(box_mesh((3, 3, 3), (12.0, 10.0, 14.0), jitter=0.2, seed=2), OBLIQUE, (-5.0, -4.0, -6.0))
+    centre = mesh.points.mean(axis=0)
+    direction = rotation((0.3, 1.0, -0.2), 0.4)
+    geometry = ImageGeometry((26, 24, 28), (0.9, 0.8, 1.0), tuple(centre - direction @ (np.array([12.5, 11.5, 13.5])
+                                                                                        * (0.9, 0.8, 1.0))), direction)
+    x = geometry.voxel_centres_lps() - centre
+    image = -700.0 + x @ np.array([6.0, -4.0, 3.0])  # linear: trilinear sampling and its gradient are exact
+    flat, tet_of_voxel, weights = locate_inside(mesh, geometry)
+    k, j, i = np.unravel_index(flat, geometry.array_shape)
+    voxels = geometry.index_to_lps(np.stack([i, j, k], axis=1))
+    mismatch = ImageMismatch.at_level(0.0, image, geometry, image, geometry, (k, j, i), mesh=mesh,
+                                      shape_gradients=fem.element_gradient_operators(mesh), voxels=voxels,
+                                      tet_of_voxel=tet_of_voxel, weights=weights,
+                                      shape_functions=interpolation_matrix(mesh.n_nodes, mesh.tets, tet_of_voxel,
+                                                                           weights),
+                                      mass_preserving=mass_preserving)
+    rng = np.random.default_rng(4)
+    u = 0.4 * rng.normal(size=mesh.points.shape)
+    du = rng.normal(size=mesh.points.shape)
+    jacobian = mismatch.jacobian(mismatch.state(u, 0.0))
+    step = 1e-4
+    numeric = (mismatch.state(u + step * du, 0.0).residual - mismatch.state(u - step * du, 0.0).residual) / (2 * step)
+    analytic = jacobian @ du.ravel()
+    error = np.linalg.norm(analytic - numeric) / np.linalg.norm(numeric)
+    assert error < 1e-6, error
+    state = mismatch.state(u, 0.0)
+    if mass_preserving:
+        assert not np.allclose(state.volume_ratio, 1.0)
+    else:  # r = I_EI(X + u) - I_EE(X), J plays no part
+        np.testing.assert_array_equal(state.volume_ratio, 1.0)
+        np.testing.assert_allclose(state.residual, state.value - (mismatch.reference - 1000.0))
+
+
+def test_signed_distance_image_is_the_depth_clamped_and_scaled():
+    """The distance step's image of a ball: minus the depth inside, the distance outside, clamped
+    at the clamp and divided by the scale; a scale that is not positive is an input error."""
+    from LungFERegLib import masks
+
+    geometry = ImageGeometry((60, 56, 50), (0.8, 0.9, 1.1), (0.0, 0.0, 0.0), tuple(np.eye(3).ravel()))
+    x = geometry.voxel_centres_lps()
+    centre = geometry.index_to_lps(np.array([[29.5, 27.5, 24.5]]))[0]
+    radius = np.linalg.norm(x - centre, axis=-1)
+    ball = radius <= 18.0
+    phi = masks.signed_distance_image(ball, geometry, clamp_mm=10.0)
+    exact = np.clip(radius - 18.0, -10.0, 10.0)
+    near = np.abs(radius - 18.0) < 12.0
+    assert np.abs(phi - exact)[near].max() < 1.0  # voxel-centre distances, within a voxel
+    assert phi.min() == pytest.approx(-10.0) and phi.max() == pytest.approx(10.0)
+    np.testing.assert_allclose(masks.signed_distance_image(ball, geometry, scale=2.0, clamp_mm=10.0), phi / 2.0,
+                               rtol=1e-6)
+    with pytest.raises(InputError, match="scale must be positive"):
+        masks.signed_distance_image(ball, geometry, scale=0.0)
+    # the ball cut by the grid's last k slices (a lung leaving the field of view): the cut face is
+    # not a surface (the ball goes on beyond it as its border slice), and farther from it than the
+    # clamp the image is the uncut one
+    cut = ball[:40]  # k < 40: the plane k = 39.5 runs 15 voxels (16.5 mm) above the centre
+    phi_cut = masks.signed_distance_image(cut, ImageGeometry((60, 56, 40), geometry.spacing, geometry.origin,
+                                                             geometry.direction), clamp_mm=10.0)
+    # the last slice's centre lies 0.55 mm below the cut face and about 7 mm from the ball's
+    # surface below it (the rim of the cut): its depth is that, not the half voxel to the face
+    top = cut[-1] & (radius[39] < 16.2)
+    assert top.any() and phi_cut[-1][top].max() < -5.0
+    far = np.arange(40) < 39.5 - 10.0 / 1.1 - 1  # k more than the clamp below the cut
+    np.testing.assert_allclose(phi_cut[far], phi[:40][far], atol=0.01)  # the volume-matching level moves
+
+
+def test_the_distance_step_recovers_the_expansion_from_the_masks_alone(affine_case):
+    """Masks only, the distance step (the image step on the masks' signed distances, the EI depth
+    scaled by the volume ratio) recovers the anisotropic expansion's displacement closer than the
+    pressure field (measured: 0.172 against 0.320 mm RMS in the deep lung) with J almost as close
+    (RMS(J) 0.037 against 0.023: its prior, depth kept in proportion, is exact for an isotropic
+    expansion only), holds the hilum by default, and inverts nothing."""
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    truth = strain_measures(AFFINE - np.eye(3))
+    deep = None
+    errors = {}
+    for fine in ("distance", "pressure-field"):
+        result = _register(affine_case, fine)
+        assert result.summary["mesh"]["inverted_elements"] == 0
+        deep = _deep_lung(result, ee_mask, geometry) if deep is None else deep
+        x = geometry.voxel_centres_lps()[deep]
+        expected = (x - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
+        errors[fine] = (float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth["J"]) ** 2))),
+                        float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1)))))
+        if fine == "distance":
+            assert result.summary["options"]["hilum"] == "fixed"  # masks alone do not show a moved hilum
+            assert "ei_offset_HU" in result.summary["loads"]["fine_info"]
+    assert errors["distance"][1] < 0.7 * errors["pressure-field"][1], errors  # the interior's motion
+    assert errors["distance"][0] < 0.05, errors  # its volume change stays close, if not closer

@@ -141,7 +141,9 @@ class ImageOptions:
     (three more unknowns per lung, eliminated like the offset: ``_Bordered``), for scans whose
     carina moves between the phases (not in one scanner frame, or a patient who moved); reported
     as ``hilum_translation_mm`` ({lung: [x, y, z]}), and with the previous fit's shift as
-    ``hilum_shift_mm``. Off: the hilum keeps the previous fit's position. ``--hilum translate``."""
+    ``hilum_shift_mm``. Off: the hilum keeps the previous fit's position. ``--hilum translate``.
+    mass_preserving: the EI intensity scales by 1 / J (CT densities); False for images that are no
+    densities (the distance step's signed distances), which are compared as they are."""
 
     levels_mm: tuple[float, ...] = (1.5, 0.5)
     iterations_per_level: int | tuple[int, ...] = (5, 4)
@@ -154,6 +156,7 @@ class ImageOptions:
     fit_offset: bool = False
     coarse_grid: float | None = 3.0
     hilum_translation: bool = False
+    mass_preserving: bool = True
 
     def counts(self) -> tuple[int, ...]:
         """The iterations of each level; ValueError for a count per level that does not match or a
@@ -454,7 +457,7 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
         mismatch = ImageMismatch.at_level(sigma, ee_ct, ee_geometry, ei_ct, ei_geometry, tuple(kji.T), mesh=mesh,
                                           shape_gradients=gradients, voxels=voxels, tet_of_voxel=lung.tet_of_voxel,
                                           weights=lung.weights, shape_functions=shape_functions,
-                                          view=images.ei_geometry)
+                                          view=images.ei_geometry, mass_preserving=options.mass_preserving)
 
         def report(rms_hu: float, sigma: float = sigma) -> None:
             image_rms.append(rms_hu)
@@ -476,5 +479,6 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
         info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
         info["hilum_shift_mm"] = added_shifts(previous.info.get("hilum_shift_mm"),
                                               {f"lung{label}": t for label, t in zip(lungs, moved)})
-    warn_about_calibration(info["ei_offset_suggested_HU"], options.fit_offset)
+    if options.mass_preserving:  # an offset between signed distances is no calibration
+        warn_about_calibration(info["ei_offset_suggested_HU"], options.fit_offset)
     return FitResult(u, {}, total, surface_plane_rms(u, surf, target, tree), history, info)

@@ -5,7 +5,9 @@ CT and the EI CT pulled back through the FE map, over the EE lung voxels,
 
 Huber-weighted (``ImageMismatch``), with the image sampling, cropping and smoothing it needs.
 An expanded voxel holds the same tissue spread over J times the volume, so HU + 1000 scales by
-1 / J; d is one global HU offset of the EI CT (0 unless fitted).
+1 / J; d is one global HU offset of the EI CT (0 unless fitted). With ``mass_preserving=False``
+(images that are not densities: the distance step's signed distances of the masks) J is left out,
+r_v = I_EI(X_v + u(X_v)) + d - I_EE(X_v).
 
 Images are numpy (k, j, i) on ``ImageGeometry`` grids; points LPS mm (p, 3); gradients in world
 LPS axes.
@@ -131,14 +133,19 @@ def _huber(residual: np.ndarray, threshold: float) -> np.ndarray:
 
 
 def _residual_jacobian(mesh: TetMesh, tet_of_voxel: np.ndarray, weights: np.ndarray, value: np.ndarray,
-                       gradient: np.ndarray, deformation: np.ndarray, shape_gradients: np.ndarray) -> sp.csr_matrix:
+                       gradient: np.ndarray, deformation: np.ndarray, shape_gradients: np.ndarray,
+                       mass_preserving: bool = True) -> sp.csr_matrix:
     """d r_v / d u (v, 3n) of r_v = J_e (I(X_v + u(X_v)) + 1000) - ref_v, voxel v in tet e:
     J_e N_a(X_v) dI/dx  (the image moves under the voxel)  +  (I + 1000) J_e F_e^-T grad N_a
-    (the tet's volume change scales the density), for the four nodes a of e."""
-    det = determinant(deformation)
-    volume_term = np.matmul(shape_gradients, np.swapaxes(cofactor(deformation), 1, 2))  # J F^-T grad N
-    data = (det[tet_of_voxel][:, None, None] * weights[:, :, None] * gradient[:, None, :]
-            + (value - AIR_HU)[:, None, None] * volume_term[tet_of_voxel])  # (v, 4, 3)
+    (the tet's volume change scales the density), for the four nodes a of e; without
+    ``mass_preserving`` (r_v = I(X_v + u(X_v)) - ref_v) the first term with J_e = 1."""
+    if mass_preserving:
+        det = determinant(deformation)
+        volume_term = np.matmul(shape_gradients, np.swapaxes(cofactor(deformation), 1, 2))  # J F^-T grad N
+        data = (det[tet_of_voxel][:, None, None] * weights[:, :, None] * gradient[:, None, :]
+                + (value - AIR_HU)[:, None, None] * volume_term[tet_of_voxel])  # (v, 4, 3)
+    else:  # r_v = I(X_v + u(X_v)) - I_EE(X_v): only the image moves
+        data = weights[:, :, None] * gradient[:, None, :]
     nodes = mesh.tets[tet_of_voxel]
     rows = np.repeat(np.arange(len(tet_of_voxel)), 12)
     cols = (3 * nodes[:, :, None] + np.arange(3)).ravel()
@@ -166,7 +173,8 @@ class ImageMismatch:
     voxels, spread s (HU) and Huber threshold (HU). ``shape_gradients``: the mesh's P1 gradients.
     ``view``: the whole EI scan's grid (``moving`` may be a crop of it); a voxel mapped beyond it
     has no EI intensity to compare with (the lung left the scan's field of view) and drops out of
-    the term (residual, derivative and offset coupling 0) instead of reading the border's value."""
+    the term (residual, derivative and offset coupling 0) instead of reading the border's value.
+    ``mass_preserving``: False compares the images as they are (no J factor; ``volume_ratio`` 1)."""
 
     mesh: TetMesh
     shape_gradients: np.ndarray
@@ -181,6 +189,7 @@ class ImageMismatch:
     spread: float
     threshold: float
     view: ImageGeometry | None = None
+    mass_preserving: bool = True
 
     @classmethod
     def at_level(cls, sigma_mm: float, ee_ct: np.ndarray, ee_geometry: ImageGeometry, ei_ct: np.ndarray,
@@ -201,7 +210,8 @@ class ImageMismatch:
         positions = self.voxels + self.shape_functions @ displacement
         value, gradient = sample_with_gradient(self.moving, self.moving_geometry, positions, self.moving_gradients)
         deformation = displacement_gradient(self.mesh, displacement, self.shape_gradients) + np.eye(3)
-        volume_ratio = determinant(deformation)[self.tet_of_voxel]
+        volume_ratio = (determinant(deformation)[self.tet_of_voxel] if self.mass_preserving
+                        else np.ones(len(positions)))
         value = value + shift
         residual = volume_ratio * (value - AIR_HU) - self.reference
         if self.view is not None:
@@ -222,7 +232,7 @@ class ImageMismatch:
     def jacobian(self, state: ImageState) -> sp.csr_matrix:
         """d r / d u (v, 3n) (``_residual_jacobian``)."""
         return _residual_jacobian(self.mesh, self.tet_of_voxel, self.weights, state.value, state.gradient,
-                                  state.deformation, self.shape_gradients)
+                                  state.deformation, self.shape_gradients, self.mass_preserving)
 
     def best_shift(self, state: ImageState) -> float:
         """The HU shift of the EI CT that the image term would take at this state, u held: the

@@ -47,6 +47,7 @@ FIT_STEPS: dict[str, FitStep] = {
     "hyperelastic": FitStep(fine_hyperelastic, HyperelasticOptions),
     "pressure-field": FitStep(fine_pressure_field, PressureFieldOptions),
     "image": FitStep(fine_image, ImageOptions),
+    "distance": FitStep(fine_image, ImageOptions),  # the image step on the masks' signed distances
 }
 
 
