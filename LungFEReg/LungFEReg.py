@@ -154,6 +154,7 @@ class FineMethod(enum.Enum):
     PRESSURE_FIELD = "pressure-field"
     IMAGE = "image"
     DISTANCE = "distance"
+    DISTANCE_HYPERELASTIC = "distance-hyperelastic"
     SPRINGS = "springs"
     HYPERELASTIC = "hyperelastic"
     DISPLACEMENT = "displacement"

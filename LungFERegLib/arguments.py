@@ -60,7 +60,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fine", choices=FINE_METHODS, default="auto",
                    help="fine step after the coarse load fit: image (needs --ct and --ct-ei), distance (the "
                         "image step on the masks' signed distances: masks only, the closest interior of the "
-                        "masks-only steps), pressure-field, springs, hyperelastic (two-way springs on the "
+                        "masks-only steps), distance-hyperelastic (the distance step, then hyperelastic from it: "
+                        "its interior and the closest surface), pressure-field, springs, hyperelastic (two-way springs on the "
                         "neo-Hookean model: the closest surface fit, never inverts an element, slower), "
                         "displacement (the paper's) or none; default auto = image when both CTs are given, else "
                         "hyperelastic with landmarks, else pressure-field")

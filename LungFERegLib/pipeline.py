@@ -23,7 +23,8 @@ from . import distance, fem, masks, meshing, regions, resample, surfaces
 from . import field_of_view as fov
 from . import frames as frames_
 from .fem import pardiso
-from .fit import (CoarseOptions, DisplacementOptions, FitProblem, FitResult, HyperelasticOptions, ImageOptions,
+from .fit import (CoarseOptions, DisplacementOptions, DistanceHyperelasticOptions, FitProblem, FitResult,
+                  HyperelasticOptions, ImageOptions,
                   ImagePair, PressureFieldOptions, SpringsOptions, build_problem, field_spacing, run_step,
                   target_surface)
 from .fit.hyperelastic import HYPERELASTIC_FORWARD, HYPERELASTIC_ITERATIONS
@@ -55,8 +56,15 @@ __all__ = ["Cancelled", "ProgressCallback", "FINE_METHODS", "HILUM_MODES", "MATE
 #: it asks each EE point to keep its depth below the pleura in proportion to the lung's size,
 #: regularised by the FE model as the image step is; with --hilum translate the lowest landmark
 #: error of any masks-only fit or registration measured on COPD 1 and 3, and on the phantoms the
-#: closest masks-only strain (README *Real lungs, masks only*).
-FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image", "distance")
+#: closest masks-only strain (README *Real lungs, masks only*). "distance-hyperelastic": the distance
+#: step, then the hyperelastic step from its state (``fit.steps.distance_then_hyperelastic``): its
+#: interior and the hyperelastic step's surface.
+FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image", "distance",
+                "distance-hyperelastic")
+#: the fine steps that end with the hyperelastic step (its options, the neo-Hookean material)
+HYPERELASTIC_STEPS = ("hyperelastic", "distance-hyperelastic")
+#: the fine steps that run on the masks' signed distances (``distance_images``)
+DISTANCE_STEPS = ("distance", "distance-hyperelastic")
 #: the distance step's weight of the elastic regulariser (``ImageOptions.alpha``; the image step's is
 #: 0.3), chosen on COPD 1 and 2 (0.03 / 0.1 / 0.3 / 1: mean TRE 10.72 / 10.75 / 10.91 / 11.23 mm; of the
 #: two that tie, the one that leans more on the model), COPD 3 held out
@@ -327,15 +335,18 @@ def _fine_options(options: RegistrationOptions):
         return PressureFieldOptions(spacing_mm=options.field_spacing_mm, shifts=options.hilum != "fixed")
     if fine == "springs":
         return SpringsOptions()
-    if fine == "hyperelastic":
-        return HyperelasticOptions(iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
-                                   release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power)
+    # the distance step translates the hilum unless it is held (deform: the hyperelastic step then releases it)
+    distance = ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum != "fixed")
+    if fine in HYPERELASTIC_STEPS:
+        surface = HyperelasticOptions(iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
+                                      release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power)
+        return surface if fine == "hyperelastic" else DistanceHyperelasticOptions(distance, surface)
     if fine == "displacement":
         return DisplacementOptions()
     if fine == "image":
         return ImageOptions(fit_offset=options.fit_hu_offset, hilum_translation=options.hilum == "translate")
     if fine == "distance":  # signed distances are no densities, and no scanner calibrates them
-        return ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum == "translate")
+        return distance
     return NoOptions()
 
 
@@ -578,7 +589,7 @@ def register(
     placed = None if landmarks is None else place_landmarks(mesh, landmarks, mesh.points[boundary_nodes], ei_points)
     stages.start("assembly")
     element_E, regional = _element_moduli(mesh, options, stiffness_labels, stiffness_geometry or ee_geometry)
-    if options.fine == "distance":
+    if options.fine in DISTANCE_STEPS:
         images = distance_images(lungs.ee_mask, lungs.ee_geometry, lungs.ei_mask, lungs.ei_geometry)
     else:
         images = (None if ee_ct is None or ei_ct is None else
@@ -594,7 +605,7 @@ def register(
     if placed is not None and placed.used.any():
         spring = options.landmark_weight * problem.mean_modulus_kpa * meshed.size_mm  # mN/mm per unit weight
         problem = replace(problem, terms=(landmark_term(mesh, placed, spring, radius),))
-        if options.material == "neo-hookean" and options.fine not in ("image", "distance", "hyperelastic"):
+        if options.material == "neo-hookean" and options.fine not in ("image", "distance", *HYPERELASTIC_STEPS):
             log.warning("--material neo-hookean re-solves the interior from the fitted boundary, so the landmarks "
                         "act only through the boundary there; --fine hyperelastic keeps them in the interior")
     stages.start("coarse_fit")
@@ -672,19 +683,19 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else masks_only)
     if options.hilum == "auto":  # the CTs show where the hilum went; masks alone (distances too) do not
         options = replace(options, hilum="translate" if options.fine == "image" else "fixed")
-    if options.fine == "hyperelastic" and options.material != "neo-hookean":
+    if options.fine in HYPERELASTIC_STEPS and options.material != "neo-hookean":
         log.info("the hyperelastic fine step fits the neo-Hookean model, so its stress is reported")
         options = replace(options, material="neo-hookean")
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
-    if options.hyperelastic_far_power and options.fine != "hyperelastic":
+    if options.hyperelastic_far_power and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-far-power weights the hyperelastic step's springs, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
-    if options.hilum == "deform" and options.fine != "hyperelastic":
+    if options.hilum == "deform" and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step, but the fine "
                          f"step is '{options.fine}': use --fine hyperelastic, or --hilum translate")
-    if options.hyperelastic_iterations is not None and options.fine != "hyperelastic":
+    if options.hyperelastic_iterations is not None and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
     return options
@@ -804,6 +815,9 @@ def _stress(mesh: TetMesh, u: np.ndarray, gradient: np.ndarray, element_strain: 
         material_info = {"interior": f"the {options.fine} step's displacement, kept; the stress is evaluated on it"}
     elif options.fine == "hyperelastic":
         material_info = {"interior": "the hyperelastic fit's neo-Hookean equilibrium"}
+    elif options.fine == "distance-hyperelastic":
+        material_info = {"interior": "the hyperelastic fit's neo-Hookean equilibrium under the load that holds the "
+                                     "distance step's state"}
     else:
         u, gradient, element_strain, material_info = _neo_hookean_interior(mesh, u, facets, element_E, nu, options,
                                                                            progress)

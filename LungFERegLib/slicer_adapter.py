@@ -589,7 +589,7 @@ def hyperelastic_iterations_from_gui(iterations: int, fine_method: str) -> int |
     number is set but the fine step is not the hyperelastic one."""
     if iterations <= 0:
         return None
-    if fine_method != "hyperelastic":
+    if fine_method not in ("hyperelastic", "distance-hyperelastic"):
         raise InputError(f"hyperelastic iterations are set but the fine step is '{fine_method}': set the fine "
                          "step to hyperelastic, or the iterations to 0")
     return int(iterations)

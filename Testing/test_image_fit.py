@@ -454,3 +454,58 @@ def test_the_distance_step_recovers_the_expansion_from_the_masks_alone(affine_ca
             assert "ei_offset_HU" in result.summary["loads"]["fine_info"]
     assert errors["distance"][1] < 0.7 * errors["pressure-field"][1], errors  # the interior's motion
     assert errors["distance"][0] < 0.05, errors  # its volume change stays close, if not closer
+
+
+def test_distance_then_hyperelastic_keeps_the_interior_and_brings_the_surface_closer(affine_case):
+    """``distance-hyperelastic``: the hyperelastic step started from the distance step's state, with
+    the load that holds that state, matches the EI surface closer than the distance step alone
+    while the interior stays where the distance step put it (measured: HD95 0.222 -> 0.125 mm, mean
+    distance 0.082 -> 0.045 mm, deep-lung displacement error 0.1723 -> 0.1726 mm), inverts nothing,
+    and records both steps."""
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    results = {fine: _register(affine_case, fine) for fine in ("distance", "distance-hyperelastic")}
+    chained = results["distance-hyperelastic"]
+    assert chained.summary["mesh"]["inverted_elements"] == 0
+    info = chained.summary["loads"]["fine_info"]
+    assert "stopped" in info and "image_rms_HU" in info["distance"]
+    assert chained.summary["options"]["material"] == "neo-hookean"
+    deep = _deep_lung(results["distance"], ee_mask, geometry)
+    x_truth = geometry.voxel_centres_lps()[deep]
+    expected = (x_truth - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
+    error = {f: float(np.sqrt(np.mean(np.sum((r.grid_displacement[deep] - expected) ** 2, axis=1))))
+             for f, r in results.items()}
+    surface = {f: (r.summary["surface_error"]["hd95_mm"], r.summary["surface_error"]["mean_mm"])
+               for f, r in results.items()}
+    assert all(c < 0.7 * d for c, d in zip(surface["distance-hyperelastic"], surface["distance"])), surface
+    assert error["distance-hyperelastic"] < 1.05 * error["distance"], error
+
+
+def test_the_balancing_load_holds_a_state_in_equilibrium(affine_case):
+    """``fit.hyperelastic.balanced_state``: the neo-Hookean internal force at the state's
+    displacement, so the residual of the model under that load vanishes there (to round-off), and
+    an inverted state is refused."""
+    from LungFERegLib.fit.hyperelastic import balanced_state
+
+    mesh = transformed(box_mesh((3, 3, 3), (9.0, 8.0, 10.0), jitter=0.2, seed=1), OBLIQUE)
+    rng = np.random.default_rng(2)
+    u = 0.3 * rng.normal(size=mesh.points.shape)
+    problem = dataclasses.make_dataclass("P", ["mesh", "youngs_modulus_kpa", "poisson_ratio"])(mesh, 1.0, 0.3)
+    state = fit.FitResult(u, {}, 0, 0.0, [], {})
+    load = balanced_state(problem, state).load
+    lam, mu = (np.full(mesh.n_tets, v) for v in fem.lame_parameters(1.0, 0.3))
+    G = fem.element_gradient_operators(mesh)
+    volumes = np.abs(np.linalg.det(mesh.points[mesh.tets[:, 1:]] - mesh.points[mesh.tets[:, :1]])) / 6.0
+
+    def energy(v):
+        F = fem.displacement_gradient(mesh, v.reshape(-1, 3), G) + np.eye(3)
+        return fem.neo_hookean_energy(F, lam, mu, volumes) - load @ v.ravel()
+
+    step = 1e-6
+    direction = rng.normal(size=u.size)
+    slope = (energy(u.ravel() + step * direction) - energy(u.ravel() - step * direction)) / (2 * step)
+    assert abs(slope) < 1e-6 * np.linalg.norm(load) * np.linalg.norm(direction)
+    folded = u.copy()
+    folded[mesh.tets[0, 0]] = (mesh.points[mesh.tets[0, 1:]].mean(axis=0) * 2 - mesh.points[mesh.tets[0, 0]]
+                               - mesh.points[mesh.tets[0, 0]])
+    with pytest.raises(ValueError, match="inverted"):
+        balanced_state(problem, fit.FitResult(folded, {}, 0, 0.0, [], {}))

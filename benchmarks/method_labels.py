@@ -19,7 +19,7 @@ def parse_method(label: str, far_power: bool = True) -> tuple[str, str, float]:
         raise ValueError(f"{label!r}: unknown fine method {fine!r}")
     if len(hilum) > 1 or any(s not in HILUM_SUFFIXES for s in hilum):
         raise ValueError(f"{label!r}: at most one of +shift, +deform")
-    if far and (not far_power or len(far) > 1 or fine != "hyperelastic"):
+    if far and (not far_power or len(far) > 1 or fine not in ("hyperelastic", "distance-hyperelastic")):
         raise ValueError(f"{label!r}: one +farP, after hyperelastic only" if far_power else
                          f"{label!r}: no +farP here (use --hyperelastic-far-power)")
     try:

@@ -157,8 +157,8 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         mask, geometry = read_mask(ee)
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
-    iterations = hyperelastic_iterations if fine == "hyperelastic" else None
-    power = far_power if fine == "hyperelastic" else 0.0
+    iterations = hyperelastic_iterations if fine in ("hyperelastic", "distance-hyperelastic") else None
+    power = far_power if fine in ("hyperelastic", "distance-hyperelastic") else 0.0
     options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher,
                                   surface_mesh_size_mm=surface_size_mm, hyperelastic_iterations=iterations,
                                   hyperelastic_far_power=power).validated()

@@ -38,7 +38,7 @@ from .problem import (
                       target_surface,
 )
 from .springs import SpringsOptions, fine_springs
-from .steps import FIT_STEPS, run_step
+from .steps import FIT_STEPS, DistanceHyperelasticOptions, run_step
 from .terms import LinearResiduals, SpringPlanes, point_targets, spring_planes
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
     "DisplacementOptions", "fine_displacement", "HyperelasticOptions", "admissible_start", "fine_hyperelastic",
     "ImageOptions", "fine_image", "PressureFieldOptions", "field_spacing", "fine_pressure_field", "FitProblem",
     "FitResult", "ImagePair", "SurfaceNodes", "TargetSurface", "build_problem", "inverted_elements", "rest_state",
-    "surface_nodes", "target_surface", "SpringsOptions", "fine_springs", "FIT_STEPS", "run_step",
+    "surface_nodes", "target_surface", "SpringsOptions", "fine_springs", "FIT_STEPS", "DistanceHyperelasticOptions",
+    "run_step",
     "LinearResiduals", "SpringPlanes", "point_targets", "spring_planes",
 ]

@@ -326,6 +326,28 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     return FitResult(u, {}, len(steps), history[final], history, info, load=load)
 
 
+def balanced_state(problem: FitProblem, state: FitResult) -> FitResult:
+    """``state`` with the load (3n,) mN that holds it in equilibrium on the problem's neo-Hookean
+    model: the internal force at its displacement. The hyperelastic step started from it then
+    moves the lung only where its springs (and further terms) pull, its elastic energy measured
+    from that state's stresses: for a state that was fitted to images rather than by loads (the
+    distance step), whose interior should stay while the surface is brought closer. ValueError for a
+    state with an inverted element (the model is undefined there)."""
+    mesh = problem.mesh
+    check_material(problem.youngs_modulus_kpa, problem.poisson_ratio, mesh.n_tets)
+    lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float)
+               for value in lame_parameters(problem.youngs_modulus_kpa, problem.poisson_ratio))
+    gradients = element_gradient_operators(mesh)
+    F = displacement_gradient(mesh, state.displacement, gradients) + np.eye(3)
+    J = determinant(F)
+    if np.any(J <= 0):
+        raise ValueError(f"{int(np.sum(J <= 0))} elements of the state are inverted, where the neo-Hookean model is "
+                         "undefined: no load holds it")
+    load = neo_hookean_forces(mesh, gradients, F, inverse(F), np.log(J), lam, mu,
+                              tet_signed_volumes(mesh.points, mesh.tets))
+    return replace(state, load=load)
+
+
 def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray,
                      min_jacobian: float = 0.05) -> tuple[np.ndarray, float, float | None]:
     """A start for the hyperelastic step where the neo-Hookean energy is defined: the coarse

@@ -6,13 +6,13 @@ Positions LPS mm throughout (``problem``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 from ..progress import Progress
 from .coarse import CoarseOptions, fit_coarse
 from .displacement import DisplacementOptions, fine_displacement
-from .hyperelastic import HyperelasticOptions, fine_hyperelastic
+from .hyperelastic import HyperelasticOptions, balanced_state, fine_hyperelastic
 from .image import ImageOptions, fine_image
 from .pressure_field import PressureFieldOptions, fine_pressure_field
 from .problem import FitProblem, FitResult
@@ -28,6 +28,30 @@ def keep(problem: FitProblem, previous: FitResult, options: NoOptions = NoOption
          progress: Progress = None) -> FitResult:
     """The "none" fine step: the previous state, unchanged (the same object)."""
     return previous
+
+
+@dataclass(frozen=True)
+class DistanceHyperelasticOptions:
+    """``distance-hyperelastic``: the distance step's options (the image step's, on the masks' signed
+    distances: no density 1/J), then the hyperelastic step's."""
+
+    distance: ImageOptions = field(default_factory=lambda: ImageOptions(mass_preserving=False))
+    hyperelastic: HyperelasticOptions = field(default_factory=HyperelasticOptions)
+
+
+def distance_then_hyperelastic(problem: FitProblem, previous: FitResult,
+                               options: DistanceHyperelasticOptions = DistanceHyperelasticOptions(),
+                               progress: Progress = None) -> FitResult:
+    """The distance step for the interior (``fine_image`` on ``problem.images``, the masks' signed
+    distances), then the hyperelastic step from its state for the surface, with the load that holds
+    that state in equilibrium (``balanced_state``): the springs bring the surface close and the
+    interior follows elastically from where the distance step put it. The result is the
+    hyperelastic step's, its ``info["distance"]`` the distance step's info."""
+    first = fine_image(problem, previous, options.distance,
+                       None if progress is None else lambda f, m: progress(0.4 * f, m))
+    result = fine_hyperelastic(problem, balanced_state(problem, first), options.hyperelastic,
+                               None if progress is None else lambda f, m: progress(0.4 + 0.6 * f, m))
+    return replace(result, info={**result.info, "distance": first.info})
 
 
 @dataclass(frozen=True)
@@ -48,6 +72,7 @@ FIT_STEPS: dict[str, FitStep] = {
     "pressure-field": FitStep(fine_pressure_field, PressureFieldOptions),
     "image": FitStep(fine_image, ImageOptions),
     "distance": FitStep(fine_image, ImageOptions),  # the image step on the masks' signed distances
+    "distance-hyperelastic": FitStep(distance_then_hyperelastic, DistanceHyperelasticOptions),
 }
 
 
