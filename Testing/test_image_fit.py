@@ -509,3 +509,40 @@ def test_the_balancing_load_holds_a_state_in_equilibrium(affine_case):
                                - mesh.points[mesh.tets[0, 0]])
     with pytest.raises(ValueError, match="inverted"):
         balanced_state(problem, fit.FitResult(folded, {}, 0, 0.0, [], {}))
+
+
+def test_the_image_step_starts_from_a_folded_fit_relaxed_around_the_fold(affine_case, monkeypatch):
+    """A previous fit that inverts elements admits no update of the image step that inverts
+    nothing (its first level stalled on COPD 1's graded mesh), so the step starts from it relaxed
+    around the fold, as the hyperelastic step does: here the coarse fit with one interior node
+    pushed three mesh sizes through its star; the fit still lowers its mismatch from the first
+    iteration on, inverts nothing and lands where the unfolded fit does (measured: 0.17 mm deep-lung
+    displacement error either way)."""
+    from LungFERegLib.fit import inverted_elements
+
+    real = pipeline.run_step
+
+    def folded_coarse(name, problem, previous, options=None, progress=None):
+        result = real(name, problem, previous, options, progress)
+        if name != "coarse":
+            return result
+        mesh = problem.mesh
+        inner = np.setdiff1d(np.arange(mesh.n_nodes), np.unique(problem.regions.facets))
+        centre = inner[np.argmin(np.linalg.norm(mesh.points[inner] - mesh.points.mean(axis=0), axis=1))]
+        u = result.displacement.copy()
+        u[centre, 0] += 3.0 * problem.mesh_size_mm
+        assert inverted_elements(mesh, u) > 0
+        return dataclasses.replace(result, displacement=u)
+
+    monkeypatch.setattr(pipeline, "run_step", folded_coarse)
+    geometry, ee_mask = affine_case[0], affine_case[1]
+    result = _register(affine_case, "distance")
+    info = result.summary["loads"]["fine_info"]
+    assert result.summary["mesh"]["inverted_elements"] == 0
+    assert info["start_scale"] < 1.0
+    rms = info["image_rms_HU"]
+    assert rms[1] < rms[0], rms  # the first level moves
+    deep = _deep_lung(result, ee_mask, geometry)
+    x = geometry.voxel_centres_lps()[deep]
+    expected = (x - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
+    assert np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))) < 0.25

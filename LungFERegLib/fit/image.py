@@ -43,7 +43,7 @@ and cut the step by 1-2 s (one full factorisation fewer; fine_methods.md).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -59,6 +59,7 @@ from ..mesh import TetMesh, node_components, tet_signed_volumes
 from ..progress import Progress
 from ..resample import locate_inside
 from .coarse import added_shifts
+from .hyperelastic import admissible_start
 from .image_mismatch import (
     ImageMismatch,
     _lung_depth,
@@ -417,12 +418,19 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
     (the lung voxels, and their mapped positions plus ``motion_margin_mm``) before smoothing, so a
     clinical CT costs what its lung costs. The problem's further terms join the objective, their
     energy weights scaled as the surface springs are here (beta / h^2 per unit area share against
-    E / h per unit area elsewhere). Returns a FitResult: the fitted u (n, 3) LPS mm, and in
-    ``info`` the HU offset, the levels' iterations and the intensity mismatch."""
+    E / h per unit area elsewhere). A previous fit that inverts elements is first relaxed around
+    the fold (``hyperelastic.admissible_start``; ``info["start_scale"]``, ``info["start_radius_mm"]``),
+    since no step from it could invert nothing. Returns a FitResult: the fitted u (n, 3) LPS mm, and
+    in ``info`` the HU offset, the levels' iterations and the intensity mismatch."""
     counts = options.counts()  # bad options fail before any work
     if problem.images is None:
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     mesh, surf, target, images = problem.mesh, problem.surface, problem.target, problem.images
+    # a previous fit that folds elements (the linear coarse fit can, on fine surfaces) admits no step
+    # that inverts nothing: start from it relaxed around the fold, as the hyperelastic step does
+    start, start_scale, start_radius = admissible_start(mesh, problem.regions, previous.displacement)
+    if start_scale < 1.0:
+        previous = replace(previous, displacement=start)
     grid_mm = None if options.coarse_grid is None else options.coarse_grid * problem.mesh_size_mm
     bases = (grid_mm,) * (len(options.levels_mm) - 1) + (None,)  # the last level: the nodes themselves
     lung = _lung_voxels(mesh, images, options)
@@ -473,7 +481,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
             "level_unknowns": level_unknowns, "n_voxels": int(lung.flat.size), "n_lung_voxels": lung.n_lung_voxels,
             "ee_ct_crop_size": list(ee_geometry.size), "ei_ct_crop_size": list(ei_geometry.size),
             "ei_offset_HU": offset if options.fit_offset else None,
-            "ei_offset_suggested_HU": offset + mismatch.best_shift(state)}
+            "ei_offset_suggested_HU": offset + mismatch.best_shift(state), "start_scale": start_scale,
+            "start_radius_mm": start_radius}
     if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
         moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
         info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
