@@ -590,7 +590,8 @@ def register(
     stages.start("assembly")
     element_E, regional = _element_moduli(mesh, options, stiffness_labels, stiffness_geometry or ee_geometry)
     if options.fine in DISTANCE_STEPS:
-        images = distance_images(lungs.ee_mask, lungs.ee_geometry, lungs.ei_mask, lungs.ei_geometry)
+        images = distance_images(lungs.ee_mask, lungs.ee_geometry, lungs.ei_mask, lungs.ei_geometry,
+                                 lungs.ei_volume_mm3 / lungs.ee_volume_mm3)
     else:
         images = (None if ee_ct is None or ei_ct is None else
                   ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
@@ -702,15 +703,15 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
 
 
 def distance_images(ee_mask: np.ndarray, ee_geometry: ImageGeometry, ei_mask: np.ndarray,
-                    ei_geometry: ImageGeometry) -> ImagePair:
+                    ei_geometry: ImageGeometry, volume_ratio: float) -> ImagePair:
     """The images of the distance step: the cleaned EE and EI lung masks (k, j, i) bool on their
     LPS grids as their signed distances (``masks.signed_distance_image``), the EI one divided by
-    the cube root of the EI / EE volume ratio, so that the step asks each EE point to keep its
+    the cube root of ``volume_ratio`` (EI / EE lung volume), so that the step asks each EE point to keep its
     relative depth below the pleura: where a uniform expansion would put it. The EE mask picks the
     voxels of the term."""
-    scale = (masks.mask_volume_mm3(ei_mask, ei_geometry) / masks.mask_volume_mm3(ee_mask, ee_geometry)) ** (1 / 3)
     return ImagePair(masks.signed_distance_image(ee_mask, ee_geometry), ee_geometry,
-                     masks.signed_distance_image(ei_mask, ei_geometry, scale), ei_geometry, ee_mask, ee_geometry)
+                     masks.signed_distance_image(ei_mask, ei_geometry, volume_ratio ** (1 / 3)), ei_geometry,
+                     ee_mask, ee_geometry)
 
 
 @dataclass(frozen=True)

@@ -177,6 +177,14 @@ def _deep_lung(result, mask: np.ndarray, geometry: ImageGeometry, margin_mm: flo
     return result.grid_lung_mask & (depth > margin_mm)
 
 
+def _displacement_error(result, geometry: ImageGeometry, deep: np.ndarray) -> float:
+    """RMS (mm) over the ``deep`` voxels of the run's grid displacement against the truth
+    x = c + A (X - c), c the hilum point on the medial surface."""
+    x = geometry.voxel_centres_lps()[deep]
+    expected = (x - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
+    return float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))))
+
+
 def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     geometry, ee_mask = affine_case[0], affine_case[1]
     truth = strain_measures(AFFINE - np.eye(3))
@@ -195,11 +203,7 @@ def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     assert rms_J < 0.03, errors
     assert rms_yz < 0.02, errors
     assert rms_J < 0.5 * errors["pressure-field"][0], errors  # the images, not the surface, carry this
-    # displacement: x = c + A (X - c) on the CT grid, inside the deep lung
-    x = geometry.voxel_centres_lps()[deep]
-    hilum = np.array([RADII[0], 0.0, 0.0])
-    expected = (x - hilum) @ (AFFINE - np.eye(3)).T
-    assert np.sqrt(np.mean(np.sum((image.grid_displacement[deep] - expected) ** 2, axis=1))) < 0.3
+    assert _displacement_error(image, geometry, deep) < 0.3  # x = c + A (X - c) on the CT grid
     intensity_rms = image.summary["loads"]["fine_info"]["image_rms_HU"]
     assert intensity_rms[-1] < 0.5 * intensity_rms[0], intensity_rms
     counts = image.summary["loads"]["fine_info"]["iterations_per_level"]
@@ -445,10 +449,8 @@ def test_the_distance_step_recovers_the_expansion_from_the_masks_alone(affine_ca
         result = _register(affine_case, fine)
         assert result.summary["mesh"]["inverted_elements"] == 0
         deep = _deep_lung(result, ee_mask, geometry) if deep is None else deep
-        x = geometry.voxel_centres_lps()[deep]
-        expected = (x - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
         errors[fine] = (float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth["J"]) ** 2))),
-                        float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1)))))
+                        _displacement_error(result, geometry, deep))
         if fine == "distance":
             assert result.summary["options"]["hilum"] == "fixed"  # masks alone do not show a moved hilum
             assert "ei_offset_HU" in result.summary["loads"]["fine_info"]
@@ -470,10 +472,7 @@ def test_distance_then_hyperelastic_keeps_the_interior_and_brings_the_surface_cl
     assert "stopped" in info and "image_rms_HU" in info["distance"]
     assert chained.summary["options"]["material"] == "neo-hookean"
     deep = _deep_lung(results["distance"], ee_mask, geometry)
-    x_truth = geometry.voxel_centres_lps()[deep]
-    expected = (x_truth - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
-    error = {f: float(np.sqrt(np.mean(np.sum((r.grid_displacement[deep] - expected) ** 2, axis=1))))
-             for f, r in results.items()}
+    error = {f: _displacement_error(r, geometry, deep) for f, r in results.items()}
     surface = {f: (r.summary["surface_error"]["hd95_mm"], r.summary["surface_error"]["mean_mm"])
                for f, r in results.items()}
     assert all(c < 0.7 * d for c, d in zip(surface["distance-hyperelastic"], surface["distance"])), surface
@@ -542,7 +541,4 @@ def test_the_image_step_starts_from_a_folded_fit_relaxed_around_the_fold(affine_
     assert info["start_scale"] < 1.0
     rms = info["image_rms_HU"]
     assert rms[1] < rms[0], rms  # the first level moves
-    deep = _deep_lung(result, ee_mask, geometry)
-    x = geometry.voxel_centres_lps()[deep]
-    expected = (x - np.array([RADII[0], 0.0, 0.0])) @ (AFFINE - np.eye(3)).T
-    assert np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))) < 0.25
+    assert _displacement_error(result, geometry, _deep_lung(result, ee_mask, geometry)) < 0.25

@@ -256,7 +256,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
                  else options.stiffness_kpa_per_mm)
     iterations, forward_iterations = options.iterations, options.forward_iterations
     u, start_scale, start_radius = admissible_start(mesh, regions, previous.displacement)
-    lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float) for value in lame_parameters(E, nu))
+    lam, mu = _lame_per_tet(E, nu, mesh.n_tets)
     volumes = tet_signed_volumes(mesh.points, mesh.tets)
     gradients = element_gradient_operators(mesh)
     pattern = tet_block_pattern(mesh.tets, mesh.n_nodes)  # one per mesh: every tangent fills it
@@ -335,28 +335,39 @@ def balanced_state(problem: FitProblem, state: FitResult) -> FitResult:
     state with an inverted element (the model is undefined there)."""
     mesh = problem.mesh
     check_material(problem.youngs_modulus_kpa, problem.poisson_ratio, mesh.n_tets)
-    lam, mu = (np.broadcast_to(value, (mesh.n_tets,)).astype(float)
-               for value in lame_parameters(problem.youngs_modulus_kpa, problem.poisson_ratio))
     gradients = element_gradient_operators(mesh)
     F = displacement_gradient(mesh, state.displacement, gradients) + np.eye(3)
-    J = determinant(F)
-    if np.any(J <= 0):
-        raise ValueError(f"{int(np.sum(J <= 0))} elements of the state are inverted, where the neo-Hookean model is "
+    inverted = int(np.sum(determinant(F) <= 0))
+    if inverted:
+        raise ValueError(f"{inverted} elements of the state are inverted, where the neo-Hookean model is "
                          "undefined: no load holds it")
-    load = neo_hookean_forces(mesh, gradients, F, inverse(F), np.log(J), lam, mu,
-                              tet_signed_volumes(mesh.points, mesh.tets))
+    lam, mu = _lame_per_tet(problem.youngs_modulus_kpa, problem.poisson_ratio, mesh.n_tets)
+    load = _internal_force(mesh, gradients, F, lam, mu, tet_signed_volumes(mesh.points, mesh.tets))
     return replace(state, load=load)
+
+
+def _lame_per_tet(E, nu, n_tets: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Lamé parameters lam, mu (n_tets,) kPa of E (kPa, scalar or per tet) and nu."""
+    lam, mu = (np.broadcast_to(value, (n_tets,)).astype(float) for value in lame_parameters(E, nu))
+    return lam, mu
+
+
+def _internal_force(mesh: TetMesh, gradients: np.ndarray, F: np.ndarray, lam: np.ndarray, mu: np.ndarray,
+                    volumes: np.ndarray) -> np.ndarray:
+    """The neo-Hookean internal force (3n,) mN at deformation gradients F (m, 3, 3), all J > 0."""
+    return neo_hookean_forces(mesh, gradients, F, inverse(F), np.log(determinant(F)), lam, mu, volumes)
 
 
 def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.ndarray,
                      min_jacobian: float = 0.05) -> tuple[np.ndarray, float, float | None]:
-    """A start for the hyperelastic step where the neo-Hookean energy is defined: the coarse
-    displacement u (n, 3) mm itself if it inverts no element, else u relaxed toward r, each lung's
-    rigid part (the mean displacement of its fixed nodes: 0, or its hilum shift), only around the
-    folded tets: r + (1 - (1 - a) w) (u - r), w = exp(-d^2 / 2R^2) with d a node's distance from
-    the nearest folded tet (mm, EE frame) and R = 2, 4, 8, 16 median edges, then everywhere (w = 1),
-    the first R whose fully relaxed fold is admissible, with the largest a (bisection, to 1/1024)
-    at which every tet keeps J >= ``min_jacobian``. The fixed nodes keep their displacement when
+    """A start where every tet keeps its orientation, for the hyperelastic step (its neo-Hookean
+    energy is undefined otherwise) and the image steps (which accept no update that inverts an
+    element): the previous displacement u (n, 3) mm itself if it inverts no element, else u
+    relaxed toward r, each lung's rigid part (the mean displacement of its fixed nodes: 0, or its
+    hilum shift), only around the folded tets: r + (1 - (1 - a) w) (u - r), w = exp(-d^2 / 2R^2)
+    with d a node's distance from the nearest folded tet (mm, EE frame) and R = 2, 4, 8, 16 median
+    edges, then everywhere (w = 1), the first R whose fully relaxed fold is admissible, with the
+    largest a (bisection, to 1/1024) at which every tet keeps J >= ``min_jacobian``. The fixed nodes keep their displacement when
     the hilum moved rigidly. Returns (start, a, R mm or None for everywhere); a = 1: u itself."""
     u = np.asarray(displacement, dtype=float).reshape(-1, 3)
     folded = np.nonzero(tet_signed_volumes(mesh.points + u, mesh.tets) <= 0)[0]
@@ -385,8 +396,8 @@ def admissible_start(mesh: TetMesh, regions: BoundaryRegions, displacement: np.n
     for _ in range(10):
         middle = 0.5 * (low + high)
         low, high = (middle, high) if admissible(blend(middle, weight)) else (low, middle)
-    log.warning("the coarse fit inverts %d elements, where the neo-Hookean model is undefined: the hyperelastic "
-                "step starts from it relaxed to %.3f %s (toward each lung's rigid hilum motion)", len(folded), low,
+    log.warning("the previous fit inverts %d elements, from which the fine step cannot start: it starts from it "
+                "relaxed to %.3f %s (toward each lung's rigid hilum motion)", len(folded), low,
                 "everywhere" if radius is None else f"within about {radius:.0f} mm of the folded tets")
     return blend(low, weight), low, radius
 
@@ -399,8 +410,7 @@ def _released_hilum(mesh: TetMesh, regions: BoundaryRegions, displacement: np.nd
     its deformation gradients, in place of the coarse load there), and the tethers: three axis
     springs per fixed node to its position there (LPS mm), of stiffness tether * vertex area."""
     fixed = regions.fixed_nodes
-    forces = neo_hookean_forces(mesh, gradients, F, inverse(F), np.log(determinant(F)),
-                                          lam, mu, volumes)
+    forces = _internal_force(mesh, gradients, F, lam, mu, volumes)
     dofs = node_dofs(fixed)
     load = load.copy()
     load[dofs] = forces[dofs]
