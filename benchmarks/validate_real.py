@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import os
 import shlex
@@ -376,26 +377,23 @@ def affine_transform(fixed: sitk.Image, moving: sitk.Image, fixed_mask: sitk.Ima
     cached as affine.tfm / affine.json in ``cache`` (the demons baseline starts from it too)."""
     cache.mkdir(parents=True, exist_ok=True)
     tfm, info_file = cache / "affine.tfm", cache / "affine.json"
-    if (reuse or str(cache) in _AFFINE_DONE) and tfm.exists() and info_file.exists():
+    if reuse and tfm.exists() and info_file.exists():
         transform, info = sitk.ReadTransform(str(tfm)), json.loads(info_file.read_text())
-        info["reused"] = str(cache) not in _AFFINE_DONE
+        info["reused"] = True
         return transform, info
     log("SimpleITK affine on signed distance maps")
     transform, info = affine_registration(fixed, moving)
     info.update(transform_quality(transform, fixed_mask, moving))
     sitk.WriteTransform(transform, str(tfm))
     info_file.write_text(json.dumps(info, indent=1))
-    _AFFINE_DONE.add(str(cache))
     return transform, info
 
 
-_AFFINE_DONE: set[str] = set()  # cache folders whose affine this process computed (the demons reuse it)
-
-
-def affine_baseline(sdms, cache: Path, reuse: bool) -> tuple[dict, Callable]:
-    """(info, mapping of (n, 3) EE points to EI points) of the affine baseline."""
-    transform, info = affine_transform(*sdms, cache, reuse)
-    return info, lambda points: transform_points(transform, points)
+def affine_baseline(affine: tuple[sitk.Transform, dict]) -> tuple[dict, Callable]:
+    """(info, mapping of (n, 3) EE points to EI points) of the affine baseline, from the
+    (transform, info) of ``affine_transform``."""
+    transform, info = affine
+    return dict(info), lambda points: transform_points(transform, points)
 
 
 # --------------------------------------------------------------------------- demons
@@ -506,10 +504,12 @@ def demons_registration(fixed: sitk.Image, moving: sitk.Image, setting: DemonsSe
     return field, info
 
 
-def demons_baseline(sdms, cache: Path, reuse: bool, setting: DemonsSetting = DEMONS_SETTING) -> tuple[dict, Callable]:
+def demons_baseline(sdms, cache: Path, reuse: bool, affine: Callable[[], tuple[sitk.Transform, dict]],
+                    setting: DemonsSetting = DEMONS_SETTING) -> tuple[dict, Callable]:
     """(info, mapping of (n, 3) EE points to EI points) of the demons baseline with ``setting``: the
-    field (demons_field.mha) and info cached in ``cache``; time_s includes the affine's when it
-    starts from it."""
+    field (demons_field.mha) and info cached in ``cache``; ``affine()``: the (transform, info) of
+    ``affine_transform`` it starts from, asked for only when it runs; time_s includes the affine's
+    when it starts from it."""
     fixed, moving, fixed_mask = sdms
     cache.mkdir(parents=True, exist_ok=True)
     field_file, info_file = cache / "demons_field.mha", cache / "demons.json"
@@ -518,9 +518,9 @@ def demons_baseline(sdms, cache: Path, reuse: bool, setting: DemonsSetting = DEM
         field, info = sitk.ReadImage(str(field_file), sitk.sitkVectorFloat64), json.loads(info_file.read_text())
         info["reused"] = True
     else:
-        affine, affine_info = affine_transform(fixed, moving, fixed_mask, cache, reuse) if setting.affine_init else (None, {})
+        start, affine_info = affine() if setting.affine_init else (None, {})
         log(f"SimpleITK demons on signed distance maps: {setting.describe()}")
-        field, info = demons_registration(fixed, moving, setting, affine)
+        field, info = demons_registration(fixed, moving, setting, start)
         info["demons_time_s"] = info["time_s"]
         info["affine_time_s"] = affine_info.get("time_s", 0.0)
         info["time_s"] += info["affine_time_s"]
@@ -602,6 +602,7 @@ def run_baselines(name: str, ee: Path, ei: Path, X: np.ndarray, Y: np.ndarray, a
     keyed by ``BASELINE_LABELS``; a failing baseline gets an error entry."""
     cache = args.out / name / "baselines"
     sdms = signed_distance_pair(ee, ei)
+    affine = functools.cache(lambda: affine_transform(*sdms, cache, args.reuse))  # for the affine and demons' start
     surf = None
     out = {}
     for key in args.baselines:
@@ -613,9 +614,9 @@ def run_baselines(name: str, ee: Path, ei: Path, X: np.ndarray, Y: np.ndarray, a
             if key == "identity":
                 info, mapping = identity_baseline(sdms)
             elif key == "affine":
-                info, mapping = affine_baseline(sdms, cache, args.reuse)
+                info, mapping = affine_baseline(affine())
             elif key == "demons":
-                info, mapping = demons_baseline(sdms, cache, args.reuse)
+                info, mapping = demons_baseline(sdms, cache, args.reuse, affine)
             elif key == "bspline":
                 info, mapping = bspline_baseline(sdms, cache, args.reuse)
             else:
