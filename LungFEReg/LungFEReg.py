@@ -188,7 +188,7 @@ class Mesher(enum.Enum):
 class Hilum(enum.Enum):
     """What the fixed airway/hilum region may do (LungFERegLib.pipeline.HILUM_MODES): stay put,
     shift with its lung, or also deform with the surface in the hyperelastic step; auto: shift
-    with the image step (both CTs), else stay put."""
+    with the image step (both CTs), deform with distance-hyperelastic, else stay put."""
 
     AUTO = "auto"
     FIXED = "fixed"
@@ -238,7 +238,7 @@ class LungFERegParameterNode:
     material: Material = Material.LINEAR
     fieldSpacingMm: Annotated[float, WithinRange(0.0, 500.0)] = 0.0
     hyperelasticIterations: Annotated[int, WithinRange(0, 100)] = 0
-    hyperelasticFarPower: Annotated[float, WithinRange(0.0, 8.0)] = 0.0
+    hyperelasticFarPower: Annotated[float, WithinRange(0.0, 8.0)] = 4.0
     stiffnessMap: vtkMRMLLabelMapVolumeNode
     regionalModuli: str = ""
     solver: Solver = Solver.AUTO
@@ -671,9 +671,10 @@ class LungFERegLogic(ScriptedLoadableModuleLogic):
             field_spacing_mm=slicer_adapter.field_spacing_from_gui(p.fieldSpacingMm, p.fineMethod.value,
                                                                    p.eiVolume is not None),
             regional_moduli_kpa=regionalModuli,
-            hyperelastic_iterations=slicer_adapter.hyperelastic_iterations_from_gui(p.hyperelasticIterations,
-                                                                                    p.fineMethod.value),
-            hyperelastic_far_power=p.hyperelasticFarPower,
+            hyperelastic_iterations=slicer_adapter.hyperelastic_iterations_from_gui(
+                p.hyperelasticIterations, p.fineMethod.value, p.eiVolume is not None),
+            hyperelastic_far_power=slicer_adapter.far_power_from_gui(p.hyperelasticFarPower, p.fineMethod.value,
+                                                                     p.eiVolume is not None),
             frames=p.frames,
         )
         return self.process(

@@ -32,7 +32,8 @@ def options_from_args(args: argparse.Namespace):
 #: ``lungfereg run --help``'s closing advice (the README's *Choosing a fit*, measured there).
 RUN_EPILOG = """choosing a fit:
   both CTs given (--ct EE_CT --ct-ei EI_CT): the image step reads the tissue's motion from them
-  masks only, a first look: the defaults (about 30 s for a human lung)
+  masks only: the defaults (distance-hyperelastic, under a minute for a human lung);
+    the fastest: --fine pressure-field; a closer surface (needs pip install gmsh): add --mesher gmsh
   masks only, the closest surface (needs pip install gmsh; minutes):
     --mesher gmsh --surface-mesh-size 2.3 --fine hyperelastic --hyperelastic-far-power 4
   airways not at the same place in both scans (pre-aligned per phase, a patient who moved):
@@ -64,7 +65,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "its interior and the closest surface), pressure-field, springs, hyperelastic (two-way springs on the "
                         "neo-Hookean model: the closest surface fit, never inverts an element, slower), "
                         "displacement (the paper's) or none; default auto = image when both CTs are given, else "
-                        "hyperelastic with landmarks, else pressure-field")
+                        "hyperelastic with landmarks, else distance-hyperelastic (pressure-field: the fastest)")
     p.add_argument("--material", choices=MATERIALS, default="linear",
                    help="linear (default): the fit's linear-elastic solution and stress; neo-hookean: keep the "
                         "fitted surface, re-solve the interior with a compressible neo-Hookean model (large "
@@ -74,12 +75,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")
     p.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
                    help="hyperelastic step: most Newton iterations, the first four with forward springs only "
-                        "(default 40); it stops earlier once its energy settles and keeps its least-energy "
+                        "(one after the distance step; default 40); it stops earlier once its energy settles and keeps its least-energy "
                         "state. Each costs about one linear solve")
-    p.add_argument("--hyperelastic-far-power", type=float, default=0.0, metavar="P",
+    p.add_argument("--hyperelastic-far-power", type=float, default=None, metavar="P",
                    help="hyperelastic step: EI surface points farther than one boundary edge (mm) from the "
                         "predicted surface pull (distance / edge)^P times harder, so the fit chases its worst "
-                        "points, the Hausdorff distance (default 0: all alike; 4 on the real scans, see README)")
+                        "points, the Hausdorff distance (default 4; 0: all alike)")
     p.add_argument("--solver", choices=("auto", "direct", "amg"), default="auto",
                    help="linear solver: sparse direct, AMG-preconditioned CG, or auto by size")
     p.add_argument("--load-basis", choices=("regional", "paper"), default="regional",
@@ -89,8 +90,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "rigidly, fitted with the loads and by the image step (scans whose airways are not at "
                         "the same place, e.g. pre-aligned per phase or a patient who moved); deform: as "
                         "translate, then the hyperelastic step lets the hilum follow the EI surface too (needs "
-                        "--fine hyperelastic); auto (default): translate with the image step (both CTs), else "
-                        "fixed")
+                        "--fine hyperelastic); auto (default): translate with the image step (both CTs), deform "
+                        "with distance-hyperelastic (the masks-only default), else fixed")
     p.add_argument("--fit-hu-offset", action="store_true",
                    help="image step: also fit one HU offset of the EI CT against the EE CT, for scans from "
                         "different scanners or protocols (mass preservation reads absolute HU; the summary "

@@ -27,7 +27,7 @@ from .fit import (CoarseOptions, DisplacementOptions, DistanceHyperelasticOption
                   HyperelasticOptions, ImageOptions,
                   ImagePair, PressureFieldOptions, SpringsOptions, build_problem, field_spacing, run_step,
                   target_surface)
-from .fit.hyperelastic import HYPERELASTIC_FORWARD, HYPERELASTIC_ITERATIONS
+from .fit.hyperelastic import DISTANCE_HYPERELASTIC_FORWARD, HYPERELASTIC_FORWARD, HYPERELASTIC_ITERATIONS
 from .fit.steps import NoOptions
 from .geometry import TENSOR_COMPONENTS, ImageGeometry
 from .io import InputError, holds_integers
@@ -44,11 +44,9 @@ __all__ = ["Cancelled", "ProgressCallback", "FINE_METHODS", "HILUM_MODES", "MATE
 
 #: "auto" is "image" when both CT images are given, else "hyperelastic" with landmarks (its sliding
 #: boundary follows them, the pressure field's smooth normal tractions cannot, and unlike the
-#: linear springs it cannot fold under their pull: README *Landmarks*), else "pressure-field": the
-#: surface-only steps tie
-#: on the phantoms' interior (benchmarks/results/fine_methods.md), and on the real COPD cases the
-#: pressure field gives the lowest landmark error and never inverts elements, where springs fit the
-#: surface closer but invert elements on copd2 (benchmarks/results/validate_real.md).
+#: linear springs it cannot fold under their pull: README *Landmarks*), else ``MASKS_ONLY_FINE``.
+#: "pressure-field" (the masks-only default until 2026-12-24): a smooth normal traction field,
+#: which never inverts an element and is the fastest of the surface-driven steps.
 #: "hyperelastic": two-way sliding springs on the neo-Hookean model (fit.hyperelastic),
 #: which follow the EI surface into recesses without inverting an element; its interior is that
 #: model's equilibrium, so it always reports the neo-Hookean stress (--material is not read).
@@ -61,6 +59,13 @@ __all__ = ["Cancelled", "ProgressCallback", "FINE_METHODS", "HILUM_MODES", "MATE
 #: interior and the hyperelastic step's surface.
 FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pressure-field", "image", "distance",
                 "distance-hyperelastic")
+#: "auto"'s fine step from the masks alone (no landmarks): the distance step's interior and the
+#: hyperelastic step's surface, with the hilum deformed (``AUTO_HILUM``) and far power 4. On the
+#: default lattice (benchmarks/README.md, *Real lungs*) it beats the pressure field on every real
+#: case in both the landmark error (COPD 1-3: 8.52 / 12.46 / 3.77 against 10.65 / 13.74 / 4.49 mm)
+#: and the surface (Hausdorff 3.1-4.4 % against 7-9 %), and on the phantoms (r(e_zz) 0.77 against
+#: 0.51, RMS(J) 0.17 against 0.20), in under a minute on 2 cores.
+MASKS_ONLY_FINE = "distance-hyperelastic"
 #: the fine steps that end with the hyperelastic step (its options, the neo-Hookean material)
 HYPERELASTIC_STEPS = ("hyperelastic", "distance-hyperelastic")
 #: the fine steps that run on the masks' signed distances (``distance_images``)
@@ -73,12 +78,23 @@ DISTANCE_ALPHA = 0.1
 #: with it, may also translate rigidly, fitted with the loads (fit.coarse.translation_modes) and
 #: refitted by the pressure field and the image step (with u, from the CTs); for scans whose
 #: airways are not at the same place, e.g. per-phase pre-aligned data sets. "deform": as translate
-#: in the coarse fit, then the hyperelastic step releases the hilum, which follows the surface
-#: springs like the rest of the boundary (fit.hyperelastic, release_hilum), for scans whose hilum is
-#: not a rigidly moved copy of the EE one; needs --fine hyperelastic. "auto" (default): translate
-#: with the image step, whose CTs show where the hilum went (on phantoms with a still hilum it
-#: stays within 0.1 mm), else fixed, as masks alone cannot tell a moved hilum from a deformation.
+#: in the coarse fit (and the distance step), then the hyperelastic step releases the hilum, which
+#: follows the surface springs like the rest of the boundary (fit.hyperelastic, release_hilum), for
+#: scans whose hilum is not a rigidly moved copy of the EE one; needs a hyperelastic step. "auto"
+#: (default): ``AUTO_HILUM``.
 HILUM_MODES = ("auto", "fixed", "translate", "deform")
+#: "auto"'s hilum per fine step, "fixed" for the others. The image step translates it: the CTs show
+#: where it went (on phantoms with a still hilum it stays within 0.1 mm). distance-hyperelastic
+#: deforms it: on the real masks the hilum moved (COPD 1-3 TRE 8.52 / 12.46 / 3.77 mm deformed, 10.95 /
+#: 13.47 / 4.19 held, on the lattice), though on the phantoms, whose hilum is still, holding it is
+#: closer (r(e_zz) 0.86 against 0.77). The other masks-only steps hold it: masks alone cannot tell
+#: a moved hilum from a deformation, and their measurements were made so.
+AUTO_HILUM = {"image": "translate", "distance-hyperelastic": "deform"}
+#: the hyperelastic steps' far power when none is given (``RegistrationOptions.hyperelastic_far_power``):
+#: on the real masks it lowers the Hausdorff distance (distance-hyperelastic on the lattice, N25 5.36 ->
+#: 4.41 %, COPD 1 3.49 -> 3.13 %, the TRE within 0.01 mm); on the phantoms it changes nothing (no EI
+#: point lies far from the fitted surface)
+HYPERELASTIC_FAR_POWER = 4.0
 #: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
 #: compressible neo-Hookean Cauchy stress, for large strains; after a surface-driven fine step the
 #: interior is first re-solved with that model from the fitted boundary displacement (Newton from
@@ -118,8 +134,9 @@ class RegistrationOptions:
     # earlier once its energy settles); None: fit.hyperelastic.HYPERELASTIC_ITERATIONS (40)
     hyperelastic_iterations: int | None = None
     # hyperelastic step: backward springs of EI points d > one boundary edge e from the surface pull
-    # (d / e)^p times harder, so the fit chases its worst points (Hausdorff); 0: all alike
-    hyperelastic_far_power: float = 0.0
+    # (d / e)^p times harder, so the fit chases its worst points (Hausdorff); 0: all alike; None:
+    # HYPERELASTIC_FAR_POWER with the hyperelastic steps
+    hyperelastic_far_power: float | None = None
     # matched landmarks (register(landmarks=...)): each pulls with a spring of this many E h (mN/mm
     # per kPa mm), times its file weight; landmarks.DEFAULT_LANDMARK_WEIGHT, chosen on held-out pairs
     landmark_weight: float = DEFAULT_LANDMARK_WEIGHT
@@ -157,7 +174,8 @@ class RegistrationOptions:
         if iterations is not None and not (float(iterations).is_integer() and iterations > forward):
             raise InputError(f"--hyperelastic-iterations must be a whole number above {forward} (the "
                              f"forward-only iterations it starts with), got {iterations}")
-        if not (np.isfinite(self.hyperelastic_far_power) and 0 <= self.hyperelastic_far_power <= 8):
+        if self.hyperelastic_far_power is not None and not (np.isfinite(self.hyperelastic_far_power)
+                                                            and 0 <= self.hyperelastic_far_power <= 8):
             raise InputError(f"--hyperelastic-far-power must be a number from 0 (off) to 8, got "
                              f"{self.hyperelastic_far_power}")
         if not (np.isfinite(self.landmark_weight) and self.landmark_weight > 0):
@@ -338,8 +356,10 @@ def _fine_options(options: RegistrationOptions):
     # the distance step translates the hilum unless it is held (deform: the hyperelastic step then releases it)
     distance = ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum != "fixed")
     if fine in HYPERELASTIC_STEPS:
+        forward = HYPERELASTIC_FORWARD if fine == "hyperelastic" else DISTANCE_HYPERELASTIC_FORWARD
         surface = HyperelasticOptions(iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
-                                      release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power)
+                                      forward_iterations=forward, release_hilum=options.hilum == "deform",
+                                      far_power=options.hyperelastic_far_power)
         return surface if fine == "hyperelastic" else DistanceHyperelasticOptions(distance, surface)
     if fine == "displacement":
         return DisplacementOptions()
@@ -664,8 +684,8 @@ def _field_of_view_summary(cuts: dict, problem: FitProblem, excluded: bool) -> d
 def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labels,
                       stiffness_geometry: ImageGeometry, landmarks: bool = False) -> RegistrationOptions:
     """The options validated, with "auto" resolved (the image step when both CTs are given, else
-    the hyperelastic step with landmarks, else the pressure field; the hilum translated with the
-    image step, else fixed) and the hyperelastic step's material;
+    the hyperelastic step with landmarks, else ``MASKS_ONLY_FINE``; the hilum by ``AUTO_HILUM``) and
+    the hyperelastic step's material;
     InputError for a combination the inputs or the fine step cannot honour, before any work."""
     options = options.validated()
     if bool(options.regional_moduli_kpa) != (stiffness_labels is not None):
@@ -680,17 +700,20 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
     if options.fine == "image" and (ee_ct is None or ei_ct is None):
         raise InputError("the image fine step needs both CT images: give --ct EE_CT and --ct-ei EI_CT")
     if options.fine == "auto":
-        masks_only = "hyperelastic" if landmarks else "pressure-field"
+        masks_only = "hyperelastic" if landmarks else MASKS_ONLY_FINE
         options = replace(options, fine="image" if ee_ct is not None and ei_ct is not None else masks_only)
-    if options.hilum == "auto":  # the CTs show where the hilum went; masks alone (distances too) do not
-        options = replace(options, hilum="translate" if options.fine == "image" else "fixed")
+    if options.hilum == "auto":
+        options = replace(options, hilum=AUTO_HILUM.get(options.fine, "fixed"))
     if options.fine in HYPERELASTIC_STEPS and options.material != "neo-hookean":
         log.info("the hyperelastic fine step fits the neo-Hookean model, so its stress is reported")
         options = replace(options, material="neo-hookean")
     if options.field_spacing_mm is not None and options.fine != "pressure-field":
         raise InputError(f"--field-spacing sets the pressure-field step's basis, but the fine step is "
                          f"'{options.fine}'; drop --field-spacing or use --fine pressure-field")
-    if options.hyperelastic_far_power and options.fine not in HYPERELASTIC_STEPS:
+    if options.hyperelastic_far_power is None:
+        options = replace(options, hyperelastic_far_power=HYPERELASTIC_FAR_POWER if options.fine in HYPERELASTIC_STEPS
+                          else 0.0)
+    elif options.hyperelastic_far_power and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-far-power weights the hyperelastic step's springs, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
     if options.hilum == "deform" and options.fine not in HYPERELASTIC_STEPS:

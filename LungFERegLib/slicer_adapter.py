@@ -572,27 +572,48 @@ def regional_moduli_from_gui(map_selected: bool, moduli_text: str) -> tuple[tupl
 def field_spacing_from_gui(spacing_mm: float, fine_method: str, ei_ct_selected: bool) -> float | None:
     """The module's "Pressure-field spacing" (0 = automatic) -> ``RegistrationOptions.field_spacing_mm``.
     Raises InputError, worded for the GUI, when a spacing is set but the fine step is not the
-    pressure field (the automatic choice is the image step when an EI CT volume is selected)."""
+    pressure field (the automatic choice never is: the image step when an EI CT volume is selected,
+    else distance-hyperelastic, or hyperelastic with landmarks)."""
     if spacing_mm <= 0:
         return None
-    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
-    if fine not in ("pressure-field", "auto"):
-        why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
-        raise InputError(f"a pressure-field spacing is set but the fine step is '{fine}'{why}: set the fine step "
-                         "to pressure-field, or the spacing to 0")
+    if fine_method != "pressure-field":
+        why = ((" (auto chooses the image step because an EI CT volume is selected)" if ei_ct_selected else
+                " (auto chooses distance-hyperelastic, or hyperelastic with landmarks)") if fine_method == "auto" else "")
+        raise InputError(f"a pressure-field spacing is set but the fine step is '{fine_method}'{why}: set the fine "
+                         "step to pressure-field, or the spacing to 0")
     return float(spacing_mm)
 
 
-def hyperelastic_iterations_from_gui(iterations: int, fine_method: str) -> int | None:
+def hyperelastic_iterations_from_gui(iterations: int, fine_method: str, ei_ct_selected: bool = False) -> int | None:
     """The module's "Hyperelastic iterations" (0 = automatic) ->
     ``RegistrationOptions.hyperelastic_iterations``. Raises InputError, worded for the GUI, when a
-    number is set but the fine step is not the hyperelastic one."""
+    number is set but the fine step is not a hyperelastic one (auto is one without an EI CT volume)."""
     if iterations <= 0:
         return None
-    if fine_method not in ("hyperelastic", "distance-hyperelastic"):
-        raise InputError(f"hyperelastic iterations are set but the fine step is '{fine_method}': set the fine "
+    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
+    if fine not in ("hyperelastic", "distance-hyperelastic", "auto"):
+        why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
+        raise InputError(f"hyperelastic iterations are set but the fine step is '{fine}'{why}: set the fine "
                          "step to hyperelastic, or the iterations to 0")
     return int(iterations)
+
+
+def far_power_from_gui(power: float, fine_method: str, ei_ct_selected: bool) -> float | None:
+    """The module's "Hyperelastic far-point power" -> ``RegistrationOptions.hyperelastic_far_power``:
+    the power with a hyperelastic fine step (auto is one without an EI CT volume: distance-hyperelastic,
+    or hyperelastic with landmarks); with another step None (the library's: none) when the box holds
+    its default or 0, else InputError, worded for the GUI."""
+    from .pipeline import HYPERELASTIC_FAR_POWER, HYPERELASTIC_STEPS
+
+    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
+    if fine in (*HYPERELASTIC_STEPS, "auto"):
+        return float(power)
+    if power in (0.0, HYPERELASTIC_FAR_POWER):
+        return None
+    why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
+    raise InputError(f"a hyperelastic far-point power of {power:g} is set but the fine step is '{fine}'{why}: set "
+                     f"the fine step to hyperelastic or distance-hyperelastic, or the power back to "
+                     f"{HYPERELASTIC_FAR_POWER:g}")
 
 
 def mask_border_note(mask: np.ndarray, what: str) -> str | None:

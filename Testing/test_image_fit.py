@@ -465,7 +465,8 @@ def test_distance_then_hyperelastic_keeps_the_interior_and_brings_the_surface_cl
     distance 0.082 -> 0.045 mm, deep-lung displacement error 0.1723 -> 0.1726 mm), inverts nothing,
     and records both steps."""
     geometry, ee_mask = affine_case[0], affine_case[1]
-    results = {fine: _register(affine_case, fine) for fine in ("distance", "distance-hyperelastic")}
+    # this map holds the hilum still: hold it in both (auto deforms it in distance-hyperelastic)
+    results = {fine: _register(affine_case, fine, hilum="fixed") for fine in ("distance", "distance-hyperelastic")}
     chained = results["distance-hyperelastic"]
     assert chained.summary["mesh"]["inverted_elements"] == 0
     info = chained.summary["loads"]["fine_info"]

@@ -552,6 +552,28 @@ def test_hyperelastic_far_power_is_checked_and_reaches_the_step(cases):
     assert result.summary["mesh"]["inverted_elements"] == 0
 
 
+def test_masks_only_default_is_distance_hyperelastic_with_a_deformed_hilum(cases):
+    """From masks alone (no landmarks) "auto" runs the distance step and then the hyperelastic step
+    with the hilum released, far power 4 and one forward-only iteration (all recorded); an explicit
+    hilum and far power are kept, and with another fine step the far power stays off."""
+    case = cases("lps")
+    result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
+                               RegistrationOptions(mesh_size_mm=3.0, hyperelastic_iterations=5),
+                               fixed_mask=case.fixed_mask)
+    options, info = result.summary["options"], result.summary["loads"]["fine_info"]
+    assert (options["fine"], options["hilum"], options["hyperelastic_far_power"]) == (
+        "distance-hyperelastic", "deform", pipeline.HYPERELASTIC_FAR_POWER)
+    assert info["hilum_released"] and info["far_power"] == 4.0 and "image_rms_HU" in info["distance"]
+    assert info["forward_iterations"] == 1 and len(info["line_search_steps"]) <= 5
+    assert result.summary["mesh"]["inverted_elements"] == 0
+    held = pipeline._resolved_options(RegistrationOptions(hilum="fixed", hyperelastic_far_power=0.0), None, None,
+                                      None, case.geometry)
+    assert (held.fine, held.hilum, held.hyperelastic_far_power) == ("distance-hyperelastic", "fixed", 0.0)
+    surface_only = pipeline._resolved_options(RegistrationOptions(fine="pressure-field"), None, None, None,
+                                              case.geometry)
+    assert (surface_only.hilum, surface_only.hyperelastic_far_power) == ("fixed", 0.0)
+
+
 def test_hilum_deform_releases_the_hilum_in_the_hyperelastic_step_only(cases):
     """--hilum deform: the coarse fit shifts each lung (as translate), the hyperelastic step then
     moves the hilum nodes too, and the summary says how far; with any other fine step it is

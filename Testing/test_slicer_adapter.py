@@ -371,18 +371,39 @@ def test_run_notes_tell_a_gui_user_what_the_log_warned_about():
 def test_field_spacing_from_the_gui():
     assert sa.field_spacing_from_gui(0.0, "image", True) is None  # 0: automatic, whatever the fine step
     assert sa.field_spacing_from_gui(20.0, "pressure-field", True) == 20.0
-    assert sa.field_spacing_from_gui(20.0, "auto", False) == 20.0  # auto without an EI CT: the pressure field
-    with pytest.raises(io.InputError, match="fine step is 'image' \\(auto chooses it because an EI CT"):
+    with pytest.raises(io.InputError, match="fine step is 'auto' \\(auto chooses the image step because an EI CT"):
         sa.field_spacing_from_gui(20.0, "auto", True)
+    with pytest.raises(io.InputError, match="fine step is 'auto' \\(auto chooses distance-hyperelastic"):
+        sa.field_spacing_from_gui(20.0, "auto", False)  # masks only, auto is no longer the pressure field
     with pytest.raises(io.InputError, match="fine step is 'springs': set the fine step to pressure-field"):
         sa.field_spacing_from_gui(20.0, "springs", False)
+
+
+def test_far_power_from_the_gui():
+    """The far-point power reaches a hyperelastic step (auto without an EI CT is one); with another
+    step the box's default or 0 means none, any other value is refused, naming the fix."""
+    from LungFERegLib.pipeline import HYPERELASTIC_FAR_POWER
+
+    assert sa.far_power_from_gui(6.0, "distance-hyperelastic", True) == 6.0
+    assert sa.far_power_from_gui(0.0, "hyperelastic", False) == 0.0
+    assert sa.far_power_from_gui(2.0, "auto", False) == 2.0  # auto from masks: distance-hyperelastic
+    assert sa.far_power_from_gui(HYPERELASTIC_FAR_POWER, "pressure-field", False) is None
+    assert sa.far_power_from_gui(0.0, "auto", True) is None  # auto with an EI CT: the image step
+    with pytest.raises(io.InputError, match="power of 6 is set but the fine step is 'image' \\(auto chooses it"):
+        sa.far_power_from_gui(6.0, "auto", True)
+    with pytest.raises(io.InputError, match="fine step is 'springs': set the fine step to hyperelastic or "
+                                            "distance-hyperelastic, or the power back to 4"):
+        sa.far_power_from_gui(6.0, "springs", False)
 
 
 def test_hyperelastic_iterations_from_the_gui():
     assert sa.hyperelastic_iterations_from_gui(0, "springs") is None  # 0: automatic, whatever the fine step
     assert sa.hyperelastic_iterations_from_gui(16, "hyperelastic") == 16
-    with pytest.raises(io.InputError, match="fine step is 'auto': set the fine step to hyperelastic"):
-        sa.hyperelastic_iterations_from_gui(16, "auto")
+    assert sa.hyperelastic_iterations_from_gui(16, "auto", False) == 16  # auto from masks: distance-hyperelastic
+    with pytest.raises(io.InputError, match="fine step is 'image' \\(auto chooses it because an EI CT"):
+        sa.hyperelastic_iterations_from_gui(16, "auto", True)
+    with pytest.raises(io.InputError, match="fine step is 'springs': set the fine step to hyperelastic"):
+        sa.hyperelastic_iterations_from_gui(16, "springs")
 
 
 def test_regional_moduli_from_the_gui_text():

@@ -57,6 +57,11 @@ log = logging.getLogger(__name__)
 #: how many of them use forward springs only.
 HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
+#: the forward-only iterations after the distance step (``distance-hyperelastic``), whose surface
+#: starts close: 1 instead of 4 fitted COPD 1 / 2 alike (graded mesh, far power 4, hilum deform: HD
+#: 2.70 / 1.54 % and TRE 8.74 / 12.21 mm against 2.85 / 1.45 % and 8.71 / 12.21 mm) in three Newton
+#: steps fewer (benchmarks/README.md, *The distance step's interior with a close surface*)
+DISTANCE_HYPERELASTIC_FORWARD = 1
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
 #: iterations in a row without it end the fit (3e-3 and 3 since 2026-12-24, 1e-3 and 4 before: the
 #: real masks' fits stop 1-7 Newton steps earlier with the same surface and TRE; benchmarks/README.md,

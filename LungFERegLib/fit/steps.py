@@ -12,7 +12,7 @@ from typing import Any, Callable
 from ..progress import Progress
 from .coarse import CoarseOptions, fit_coarse
 from .displacement import DisplacementOptions, fine_displacement
-from .hyperelastic import HyperelasticOptions, balanced_state, fine_hyperelastic
+from .hyperelastic import DISTANCE_HYPERELASTIC_FORWARD, HyperelasticOptions, balanced_state, fine_hyperelastic
 from .image import ImageOptions, fine_image
 from .pressure_field import PressureFieldOptions, fine_pressure_field
 from .problem import FitProblem, FitResult
@@ -33,10 +33,12 @@ def keep(problem: FitProblem, previous: FitResult, options: NoOptions = NoOption
 @dataclass(frozen=True)
 class DistanceHyperelasticOptions:
     """``distance-hyperelastic``: the distance step's options (the image step's, on the masks' signed
-    distances: no density 1/J), then the hyperelastic step's."""
+    distances: no density 1/J), then the hyperelastic step's (by default with one forward-only
+    iteration, ``DISTANCE_HYPERELASTIC_FORWARD``: the distance step has brought the surface close)."""
 
     distance: ImageOptions = field(default_factory=lambda: ImageOptions(mass_preserving=False))
-    hyperelastic: HyperelasticOptions = field(default_factory=HyperelasticOptions)
+    hyperelastic: HyperelasticOptions = field(
+        default_factory=lambda: HyperelasticOptions(forward_iterations=DISTANCE_HYPERELASTIC_FORWARD))
 
 
 def distance_then_hyperelastic(problem: FitProblem, previous: FitResult,
