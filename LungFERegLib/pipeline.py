@@ -62,9 +62,9 @@ FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pres
 #: "auto"'s fine step from the masks alone (no landmarks): the distance step's interior and the
 #: hyperelastic step's surface, with the hilum deformed (``AUTO_HILUM``) and far power 4. On the
 #: default lattice (benchmarks/README.md, *Real lungs*) it beats the pressure field on every real
-#: case in both the landmark error (COPD 1-3: 8.52 / 12.46 / 3.77 against 10.65 / 13.74 / 4.49 mm)
-#: and the surface (Hausdorff 3.1-4.4 % against 7-9 %), and on the phantoms (r(e_zz) 0.77 against
-#: 0.51, RMS(J) 0.17 against 0.20), in under a minute on 2 cores.
+#: case in both the landmark error (COPD 1-3: 8.52 / 12.46 / 3.78 against 10.65 / 13.74 / 4.49 mm)
+#: and the surface (Hausdorff 3.1-4.5 % against 7-9 %), and on the phantoms (r(e_zz) 0.74 against
+#: 0.51, RMS(J) 0.18 against 0.20), in 35-49 s a case on 2 cores.
 MASKS_ONLY_FINE = "distance-hyperelastic"
 #: the fine steps that end with the hyperelastic step (its options, the neo-Hookean material)
 HYPERELASTIC_STEPS = ("hyperelastic", "distance-hyperelastic")
@@ -87,7 +87,7 @@ HILUM_MODES = ("auto", "fixed", "translate", "deform")
 #: where it went (on phantoms with a still hilum it stays within 0.1 mm). distance-hyperelastic
 #: deforms it: on the real masks the hilum moved (COPD 1-3 TRE 8.52 / 12.46 / 3.77 mm deformed, 10.95 /
 #: 13.47 / 4.19 held, on the lattice), though on the phantoms, whose hilum is still, holding it is
-#: closer (r(e_zz) 0.86 against 0.77). The other masks-only steps hold it: masks alone cannot tell
+#: closer (r(e_zz) 0.89 against 0.74). The other masks-only steps hold it: masks alone cannot tell
 #: a moved hilum from a deformation, and their measurements were made so.
 AUTO_HILUM = {"image": "translate", "distance-hyperelastic": "deform"}
 #: the hyperelastic steps' far power when none is given (``RegistrationOptions.hyperelastic_far_power``):
