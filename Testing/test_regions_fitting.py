@@ -657,3 +657,30 @@ def test_pressure_field_reports_the_regularisation_it_used_and_warns_of_folds_it
         kept = fit.fine_pressure_field(problem, coarse, fit.PressureFieldOptions(spacing_mm=12.0, regularisation=1e-3))
     assert kept.info["regularisation"] == pytest.approx(1e1)
     assert "7 inverted elements remain at regularisation 1.0e+01" in caplog.text
+
+
+def test_hyperelastic_fit_reusing_its_newton_matrix_reaches_the_same_surface(fitted_case):
+    """``refresh``: the Newton matrix formed every k-th iteration (and when the backward springs
+    join), the steps between solved with the last factor. On the bump case every k reaches the
+    surface of the fit that forms it every time, with fewer matrices and no inverted element
+    (measured: 9 Newton steps for k = 1, 2, 3 with 9 / 5 / 4 matrices, rms residual 0.13787 /
+    0.13790 / 0.13789 mm, energy within 0.015 %); a refresh below 1 is refused."""
+    mesh, facets, labelled, solver, patterns = fitted_case
+    nodes, target, surf, coarse, load = bump_case(fitted_case)
+    problem = problem_for(mesh, labelled, target, solver)
+
+    def run(refresh: int):
+        return fit.fine_hyperelastic(problem, coarse, fit.HyperelasticOptions(stiffness_kpa_per_mm=1 / 3,
+                                                                              iterations=30, refresh=refresh))
+
+    every, second, third = run(1), run(2), run(3)
+    assert every.info["newton_matrices"] == len(every.info["line_search_steps"])
+    for reused in (second, third):
+        assert reused.info["newton_matrices"] < len(reused.info["line_search_steps"])
+        assert reused.rms_residual_mm < 1.01 * every.rms_residual_mm, (reused.rms_residual_mm, every.rms_residual_mm)
+        kept = reused.info["energy_uJ"][reused.info["returned_iteration"]]
+        least = every.info["energy_uJ"][every.info["returned_iteration"]]
+        assert kept < least + 1e-3 * abs(least), (kept, least)
+        assert np.all(tet_signed_volumes(mesh.points + reused.displacement, mesh.tets) > 0)
+    with pytest.raises(ValueError, match="refresh must be a whole number of iterations >= 1"):
+        run(0)

@@ -62,6 +62,11 @@ HYPERELASTIC_FORWARD = 4
 #: 2.70 / 1.54 % and TRE 8.74 / 12.21 mm against 2.85 / 1.45 % and 8.71 / 12.21 mm) in three Newton
 #: steps fewer (benchmarks/README.md, *The distance step's interior with a close surface*)
 DISTANCE_HYPERELASTIC_FORWARD = 1
+#: after the distance step the Newton matrix is formed every second iteration (``refresh``): on COPD
+#: 1 / 2 (graded, far power 4, hilum deform, one forward iteration) HD 2.45 / 1.47 % and TRE 8.72 /
+#: 12.23 mm against 2.70 / 1.54 % and 8.74 / 12.21 mm forming it every time, with 10-11 Newton steps
+#: and 6-7 matrices instead of 9-10 and 9-10; every third: HD 2.86 / 1.54 % in 13 steps
+DISTANCE_HYPERELASTIC_REFRESH = 2
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
 #: iterations in a row without it end the fit (3e-3 and 3 since 2026-12-24, 1e-3 and 4 before: the
 #: real masks' fits stop 1-7 Newton steps earlier with the same surface and TRE; benchmarks/README.md,
@@ -79,7 +84,9 @@ class HyperelasticOptions:
     iterations: the most Newton steps, the first ``forward_iterations`` with forward springs only;
     release_hilum: the hilum follows the springs too (``--hilum deform``); far_power: stiffen the
     backward springs of far EI points by (distance / edge)^p; line_of_sight: springs past a rim
-    pull along the line of sight; tolerance, patience: the stopping rule (``fine_hyperelastic``)."""
+    pull along the line of sight; tolerance, patience: the stopping rule (``fine_hyperelastic``);
+    refresh: the Newton matrix is formed and factored anew every ``refresh`` iterations (and when
+    the backward springs join), the steps between reuse the last factor (``fine_hyperelastic``)."""
 
     stiffness_kpa_per_mm: float | None = None
     iterations: int = HYPERELASTIC_ITERATIONS
@@ -89,6 +96,7 @@ class HyperelasticOptions:
     line_of_sight: bool = True
     tolerance: float = HYPERELASTIC_TOLERANCE
     patience: int = HYPERELASTIC_PATIENCE
+    refresh: int = 1
 
 
 @dataclass(frozen=True)
@@ -212,7 +220,10 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     element by element onto its positive semi-definite part (``neo_hookean_tangent(project=True)``)
     plus the spring Hessian, then a backtracking line search on Pi. W is infinite for an inverted
     element, so every accepted state has all J > 0: unlike the linear springs, which fold the
-    mesh where the surface moves far, this step cannot invert an element. The fixed nodes keep the
+    mesh where the surface moves far, this step cannot invert an element. With ``refresh`` k > 1
+    that matrix is formed and factored only every k-th iteration (and when the backward springs
+    join); the iterations between solve with the last one, still a descent direction (it is positive
+    definite), which the line search takes or shortens (``info["newton_matrices"]``: how many). The fixed nodes keep the
     previous displacement (0 unless shifted); EI vertices that a fixed node matches within the
     median boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm. A
     previous state that inverts elements (the linear model can, on fine surfaces) is first relaxed
@@ -251,6 +262,8 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     mesh, regions, target = problem.mesh, problem.regions, problem.target
     E, nu = problem.youngs_modulus_kpa, problem.poisson_ratio
     check_material(E, nu, mesh.n_tets)
+    if not (float(options.refresh).is_integer() and options.refresh >= 1):
+        raise ValueError(f"the Newton matrix's refresh must be a whole number of iterations >= 1, got {options.refresh}")
     if not (options.tolerance >= 0 and options.patience >= 1):
         raise ValueError(f"the stopping rule needs tolerance >= 0 and patience >= 1, got {options.tolerance} and "
                          f"{options.patience}")
@@ -285,7 +298,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     steps: list[float] = []
     energies: list[float] = []
     rule = _LeastEnergy(options.tolerance, options.patience)
-    solver, stopped = None, "iterations"
+    solver, stopped, matrices = None, "iterations", 0
     for iteration in range(iterations):
         two_way = iteration >= forward_iterations
         planes, F = springs.at(mesh.points, u, two_way), energy.deformation(u)
@@ -298,8 +311,10 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
                 break
         F_inv, ln_J = inverse(F), np.log(determinant(F))
         gradient = energy.gradient(u, F, F_inv, ln_J, planes)
-        solver = newton_step_solver(solver, energy.hessian(F_inv, ln_J, planes, pattern), fixed_dofs,
-                                    method=problem.solver_method, points=mesh.points, low_rank=low_rank)
+        if solver is None or iteration % options.refresh == 0 or iteration == forward_iterations:
+            solver = newton_step_solver(solver, energy.hessian(F_inv, ln_J, planes, pattern), fixed_dofs,
+                                        method=problem.solver_method, points=mesh.points, low_rank=low_rank)
+            matrices += 1
         du = solver.solve(-gradient, prescribed=np.zeros(3 * mesh.n_nodes)).reshape(-1, 3)
         step = _line_search(energy, u, du, planes, current)
         u = u + step * du
@@ -324,7 +339,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
             "line_search_steps": steps, "energy_uJ": energies, "stopped": stopped, "returned_iteration": final,
             "hilum_released": bool(options.release_hilum), "far_power": float(options.far_power),
             "line_of_sight": bool(options.line_of_sight), "start_scale": start_scale,
-            "start_radius_mm": start_radius}
+            "start_radius_mm": start_radius, "newton_matrices": matrices}
     if options.release_hilum:  # how far the released hilum left its previous position
         moved = np.linalg.norm(u[regions.fixed_nodes] - previous.displacement[regions.fixed_nodes], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
