@@ -75,8 +75,8 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")
     p.add_argument("--hyperelastic-iterations", type=int, default=None, metavar="N",
                    help="hyperelastic step: most Newton iterations, the first four with forward springs only "
-                        "(one after the distance step; default 40); it stops earlier once its energy settles and keeps its least-energy "
-                        "state. Each costs about one linear solve")
+                        "(one after the distance step; default 40); it stops earlier once its energy settles "
+                        "and keeps its least-energy state. Each costs about one linear solve")
     p.add_argument("--hyperelastic-far-power", type=float, default=None, metavar="P",
                    help="hyperelastic step: EI surface points farther than one boundary edge (mm) from the "
                         "predicted surface pull (distance / edge)^P times harder, so the fit chases its worst "

@@ -577,8 +577,9 @@ def field_spacing_from_gui(spacing_mm: float, fine_method: str, ei_ct_selected: 
     if spacing_mm <= 0:
         return None
     if fine_method != "pressure-field":
-        why = ((" (auto chooses the image step because an EI CT volume is selected)" if ei_ct_selected else
-                " (auto chooses distance-hyperelastic, or hyperelastic with landmarks)") if fine_method == "auto" else "")
+        auto = (" (auto chooses the image step because an EI CT volume is selected)" if ei_ct_selected
+                else " (auto chooses distance-hyperelastic, or hyperelastic with landmarks)")
+        why = auto if fine_method == "auto" else ""
         raise InputError(f"a pressure-field spacing is set but the fine step is '{fine_method}'{why}: set the fine "
                          "step to pressure-field, or the spacing to 0")
     return float(spacing_mm)

@@ -222,9 +222,9 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     element, so every accepted state has all J > 0: unlike the linear springs, which fold the
     mesh where the surface moves far, this step cannot invert an element. With ``refresh`` k > 1
     that matrix is formed and factored only every k-th iteration (and when the backward springs
-    join); the iterations between solve with the last one, still a descent direction (it is positive
-    definite), which the line search takes or shortens (``info["newton_matrices"]``: how many). The fixed nodes keep the
-    previous displacement (0 unless shifted); EI vertices that a fixed node matches within the
+    join); the iterations between solve with the last one, still a descent direction (it is
+    positive definite), which the line search takes or shortens (``info["newton_matrices"]``: how
+    many). The fixed nodes keep the previous displacement (0 unless shifted); EI vertices that a fixed node matches within the
     median boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm. A
     previous state that inverts elements (the linear model can, on fine surfaces) is first relaxed
     around the folded tets toward each lung's rigid motion until none is (``admissible_start``;
