@@ -27,8 +27,7 @@ from .fit import (CoarseOptions, DisplacementOptions, DistanceHyperelasticOption
                   HyperelasticOptions, ImageOptions,
                   ImagePair, PressureFieldOptions, SpringsOptions, build_problem, field_spacing, run_step,
                   target_surface)
-from .fit.hyperelastic import (DISTANCE_HYPERELASTIC_FORWARD, DISTANCE_HYPERELASTIC_REFRESH, HYPERELASTIC_FORWARD,
-                                HYPERELASTIC_ITERATIONS)
+from .fit.hyperelastic import AFTER_DISTANCE, HYPERELASTIC_FORWARD, HYPERELASTIC_ITERATIONS
 from .fit.steps import NoOptions
 from .geometry import TENSOR_COMPONENTS, ImageGeometry
 from .io import InputError, holds_integers
@@ -357,12 +356,9 @@ def _fine_options(options: RegistrationOptions):
     # the distance step translates the hilum unless it is held (deform: the hyperelastic step then releases it)
     distance = ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum != "fixed")
     if fine in HYPERELASTIC_STEPS:
-        after_distance = fine == "distance-hyperelastic"  # the surface starts close: fewer forward steps and matrices
         surface = HyperelasticOptions(iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
-                                      forward_iterations=DISTANCE_HYPERELASTIC_FORWARD if after_distance
-                                      else HYPERELASTIC_FORWARD,
-                                      refresh=DISTANCE_HYPERELASTIC_REFRESH if after_distance else 1,
-                                      release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power)
+                                      release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power,
+                                      **(AFTER_DISTANCE if fine == "distance-hyperelastic" else {}))
         return surface if fine == "hyperelastic" else DistanceHyperelasticOptions(distance, surface)
     if fine == "displacement":
         return DisplacementOptions()

@@ -549,13 +549,15 @@ def test_hyperelastic_far_power_is_checked_and_reaches_the_step(cases):
                                                    hyperelastic_far_power=4.0), fixed_mask=case.fixed_mask)
     assert result.summary["options"]["hyperelastic_far_power"] == 4.0
     assert result.summary["loads"]["fine_info"]["far_power"] == 4.0
+    assert not result.summary["loads"]["fine_info"]["far_forward"]  # the plain step: backward springs only
     assert result.summary["mesh"]["inverted_elements"] == 0
 
 
 def test_masks_only_default_is_distance_hyperelastic_with_a_deformed_hilum(cases):
     """From masks alone (no landmarks) "auto" runs the distance step and then the hyperelastic step
-    with the hilum released, far power 4 and one forward-only iteration (all recorded); an explicit
-    hilum and far power are kept, and with another fine step the far power stays off."""
+    with the hilum released, far power 4 (on the forward springs too), one forward-only iteration and
+    its Newton matrix formed every second iteration (all recorded); an explicit hilum and far power
+    are kept, and with another fine step the far power stays off."""
     case = cases("lps")
     result = pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                                RegistrationOptions(mesh_size_mm=3.0, hyperelastic_iterations=5),
@@ -564,7 +566,8 @@ def test_masks_only_default_is_distance_hyperelastic_with_a_deformed_hilum(cases
     assert (options["fine"], options["hilum"], options["hyperelastic_far_power"]) == (
         "distance-hyperelastic", "deform", pipeline.HYPERELASTIC_FAR_POWER)
     assert info["hilum_released"] and info["far_power"] == 4.0 and "image_rms_HU" in info["distance"]
-    assert info["forward_iterations"] == 1 and len(info["line_search_steps"]) <= 5
+    assert info["forward_iterations"] == 1 and len(info["line_search_steps"]) <= 5 and info["far_forward"]
+    assert info["newton_matrices"] < len(info["line_search_steps"])  # formed every second iteration
     assert result.summary["mesh"]["inverted_elements"] == 0
     held = pipeline._resolved_options(RegistrationOptions(hilum="fixed", hyperelastic_far_power=0.0), None, None,
                                       None, case.geometry)

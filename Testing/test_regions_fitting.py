@@ -384,6 +384,14 @@ def test_spring_planes_energy_gradient_and_hessian_agree_with_the_linear_spring_
     d, _ = cKDTree(x[surf.nodes]).query(target.points)
     np.testing.assert_allclose(far.weights[len(surf.nodes):], 0.2 * target.areas * np.maximum(1.0, d / 1.5) ** 2)
     assert (d > 1.5).any() and (d < 1.5).any()
+    np.testing.assert_allclose(far.weights[:len(surf.nodes)], forward)  # the forward springs as they were
+    # far_forward: a node farther than far_scale from its nearest EI vertex pulls (d / scale)^p harder too
+    both = fit.spring_planes(x[surf.nodes], surf, target, target.tree, forward, 0.2 * target.areas,
+                             far_power=2.0, far_scale_mm=1.5, far_forward=True)
+    to_target, _ = target.tree.query(x[surf.nodes])
+    np.testing.assert_allclose(both.weights[:len(surf.nodes)], forward * np.maximum(1.0, to_target / 1.5) ** 2)
+    np.testing.assert_allclose(both.weights[len(surf.nodes):], far.weights[len(surf.nodes):])
+    assert (to_target > 1.5).any() and (to_target < 1.5).any()
     S, r = fit.terms.surface_spring_system(u, surf, target, target.tree, mesh.n_nodes, spring=forward)
     planes = fit.spring_planes(x[surf.nodes], surf, target, target.tree, forward)
     np.testing.assert_allclose(S @ u.ravel() - r, planes.gradient(x), atol=1e-9 * np.abs(r).max())

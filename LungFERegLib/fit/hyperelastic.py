@@ -57,16 +57,16 @@ log = logging.getLogger(__name__)
 #: how many of them use forward springs only.
 HYPERELASTIC_ITERATIONS = 40
 HYPERELASTIC_FORWARD = 4
-#: the forward-only iterations after the distance step (``distance-hyperelastic``), whose surface
-#: starts close: 1 instead of 4 fitted COPD 1 / 2 alike (graded mesh, far power 4, hilum deform: HD
-#: 2.70 / 1.54 % and TRE 8.74 / 12.21 mm against 2.85 / 1.45 % and 8.71 / 12.21 mm) in three Newton
-#: steps fewer (benchmarks/README.md, *The distance step's interior with a close surface*)
-DISTANCE_HYPERELASTIC_FORWARD = 1
-#: after the distance step the Newton matrix is formed every second iteration (``refresh``): on COPD
-#: 1 / 2 (graded, far power 4, hilum deform, one forward iteration) HD 2.45 / 1.47 % and TRE 8.72 /
-#: 12.23 mm against 2.70 / 1.54 % and 8.74 / 12.21 mm forming it every time, with 10-11 Newton steps
-#: and 6-7 matrices instead of 9-10 and 9-10; every third: HD 2.86 / 1.54 % in 13 steps
-DISTANCE_HYPERELASTIC_REFRESH = 2
+#: the hyperelastic step's options after the distance step (``distance-hyperelastic``), whose
+#: surface starts close; each chosen on COPD 1 / 2 (graded mesh, far power 4, hilum deform;
+#: benchmarks/README.md, *The masks-only default*):
+#: - forward_iterations 1 instead of 4: HD 2.70 / 1.54 % and TRE 8.74 / 12.21 mm against 2.85 / 1.45 %
+#:   and 8.71 / 12.21 mm, three Newton steps fewer;
+#: - refresh 2, the Newton matrix formed every second iteration: HD 2.45 / 1.47 %, TRE 8.72 / 12.23 mm,
+#:   6-7 matrices for 10-11 steps instead of 9-10 for 9-10; every third: HD 2.86 / 1.54 %;
+#: - far_forward, the far power on the forward springs too: HD 1.57 / 1.49 %, TRE 8.72 / 12.20 mm
+#:   (COPD 1's worst point, a strip beside the hilum left 5-8 mm inside the EI lung, now pulls).
+AFTER_DISTANCE = {"forward_iterations": 1, "refresh": 2, "far_forward": True}
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
 #: iterations in a row without it end the fit (3e-3 and 3 since 2026-12-24, 1e-3 and 4 before: the
 #: real masks' fits stop 1-7 Newton steps earlier with the same surface and TRE; benchmarks/README.md,
@@ -86,7 +86,8 @@ class HyperelasticOptions:
     backward springs of far EI points by (distance / edge)^p; line_of_sight: springs past a rim
     pull along the line of sight; tolerance, patience: the stopping rule (``fine_hyperelastic``);
     refresh: the Newton matrix is formed and factored anew every ``refresh`` iterations (and when
-    the backward springs join), the steps between reuse the last factor (``fine_hyperelastic``)."""
+    the backward springs join), the steps between reuse the last factor (``fine_hyperelastic``);
+    far_forward: the far power stiffens the forward springs of far nodes too."""
 
     stiffness_kpa_per_mm: float | None = None
     iterations: int = HYPERELASTIC_ITERATIONS
@@ -97,6 +98,7 @@ class HyperelasticOptions:
     tolerance: float = HYPERELASTIC_TOLERANCE
     patience: int = HYPERELASTIC_PATIENCE
     refresh: int = 1
+    far_forward: bool = False
 
 
 @dataclass(frozen=True)
@@ -158,6 +160,7 @@ class _Springs:
     edge_mm: float
     far_power: float
     line_of_sight: bool
+    far_forward: bool = False
 
     def at(self, points: np.ndarray, v: np.ndarray, two_way: bool) -> SpringPlanes:
         """The springs at displacement v (n, 3) mm of the mesh points (n, 3) LPS mm."""
@@ -166,7 +169,8 @@ class _Springs:
         return spring_planes(x[self.surface.nodes], self.surface, self.target, self.tree, k * self.surface.areas,
                              k * self.target.areas if two_way else None, fixed_positions=x[self.anchored],
                              fixed_reach_mm=self.edge_mm, far_power=self.far_power, far_scale_mm=self.edge_mm,
-                             plane_reach_mm=self.edge_mm if self.line_of_sight else None)
+                             plane_reach_mm=self.edge_mm if self.line_of_sight else None,
+                             far_forward=self.far_forward)
 
 
 class _LeastEnergy:
@@ -238,7 +242,8 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     whose hilum is not a rigidly moved copy of the EE one.
 
     far_power: the backward springs of EI vertices farther than the median boundary edge from the
-    surface are stiffened by (distance / edge)^far_power (``spring_planes``), so that the fit
+    surface are stiffened by (distance / edge)^far_power (``spring_planes``; with ``far_forward``
+    also the forward springs of nodes that far from the EI surface), so that the fit
     chases its worst points (the Hausdorff distance); 0 (default): all alike.
 
     Stopping: re-found correspondences need not converge; they can cycle between a few states
@@ -292,7 +297,8 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
         load, tethers = _released_hilum(mesh, regions, u, load, energy.deformation(u), gradients, lam, mu, volumes,
                                         HILUM_TETHER * stiffness)
         energy = replace(energy, load=load, tethers=tethers)
-    springs = _Springs(surf, target, tree, stiffness, anchored, spacing, options.far_power, options.line_of_sight)
+    springs = _Springs(surf, target, tree, stiffness, anchored, spacing, options.far_power, options.line_of_sight,
+                       options.far_forward)
     fixed_dofs = node_dofs(anchored)
     low_rank = energy.low_rank
     steps: list[float] = []
@@ -338,6 +344,7 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     info = {"spring_kPa_per_mm": stiffness, "forward_iterations": forward_iterations,
             "line_search_steps": steps, "energy_uJ": energies, "stopped": stopped, "returned_iteration": final,
             "hilum_released": bool(options.release_hilum), "far_power": float(options.far_power),
+            "far_forward": bool(options.far_forward),
             "line_of_sight": bool(options.line_of_sight), "start_scale": start_scale,
             "start_radius_mm": start_radius, "newton_matrices": matrices}
     if options.release_hilum:  # how far the released hilum left its previous position

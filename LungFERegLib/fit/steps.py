@@ -12,8 +12,7 @@ from typing import Any, Callable
 from ..progress import Progress
 from .coarse import CoarseOptions, fit_coarse
 from .displacement import DisplacementOptions, fine_displacement
-from .hyperelastic import (DISTANCE_HYPERELASTIC_FORWARD, DISTANCE_HYPERELASTIC_REFRESH, HyperelasticOptions,
-                           balanced_state, fine_hyperelastic)
+from .hyperelastic import AFTER_DISTANCE, HyperelasticOptions, balanced_state, fine_hyperelastic
 from .image import ImageOptions, fine_image
 from .pressure_field import PressureFieldOptions, fine_pressure_field
 from .problem import FitProblem, FitResult
@@ -34,14 +33,11 @@ def keep(problem: FitProblem, previous: FitResult, options: NoOptions = NoOption
 @dataclass(frozen=True)
 class DistanceHyperelasticOptions:
     """``distance-hyperelastic``: the distance step's options (the image step's, on the masks' signed
-    distances: no density 1/J), then the hyperelastic step's (by default with one forward-only
-    iteration, ``DISTANCE_HYPERELASTIC_FORWARD``, and its Newton matrix formed every second one,
-    ``DISTANCE_HYPERELASTIC_REFRESH``: the distance step has brought the surface close)."""
+    distances: no density 1/J), then the hyperelastic step's (by default ``AFTER_DISTANCE``: the
+    distance step has brought the surface close)."""
 
     distance: ImageOptions = field(default_factory=lambda: ImageOptions(mass_preserving=False))
-    hyperelastic: HyperelasticOptions = field(
-        default_factory=lambda: HyperelasticOptions(forward_iterations=DISTANCE_HYPERELASTIC_FORWARD,
-                                                    refresh=DISTANCE_HYPERELASTIC_REFRESH))
+    hyperelastic: HyperelasticOptions = field(default_factory=lambda: HyperelasticOptions(**AFTER_DISTANCE))
 
 
 def distance_then_hyperelastic(problem: FitProblem, previous: FitResult,

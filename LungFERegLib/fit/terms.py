@@ -134,7 +134,7 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
                   forward_weights: np.ndarray, backward_weights: np.ndarray | None = None,
                   fixed_positions: np.ndarray | None = None, fixed_reach_mm: float = np.inf,
                   far_power: float = 0.0, far_scale_mm: float = 1.0,
-                  plane_reach_mm: float | None = None) -> SpringPlanes:
+                  plane_reach_mm: float | None = None, far_forward: bool = False) -> SpringPlanes:
     """The springs of the current correspondences, surface positions (b, 3) LPS mm of ``surf``:
     forward, each surface node to the tangent plane of its nearest EI vertex (weights (b,) mN/mm);
     with ``backward_weights`` (p,) also backward, each EI vertex's tangent plane pulling the surface
@@ -148,6 +148,8 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
     far_power p > 0: an EI vertex at distance d > ``far_scale_mm`` from the node it pulls pulls
     (d / far_scale_mm)^p times harder, so that the worst-fitted points (the Hausdorff distance),
     not only the mean, drive the fit (an iteratively reweighted step toward the energy d^(2 + p)).
+    far_forward: the forward springs too, by the distance d from the node to its nearest EI vertex
+    (a node left far off the EI surface, the other half of the Hausdorff distance).
     plane_reach_mm r: a tangent plane stands for the surface only near its vertex. Where the node
     lies more than r from the vertex along the plane, the node is past a rim of the surface (an EI
     fin or recess the predicted surface does not cover, or the reverse), where a plane spring
@@ -155,11 +157,14 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
     fully at 2r (linearly in between), so that it pulls the node to the vertex. None: planes only.
     Only the correspondences that count have springs (``field_of_view.forward_kept``,
     ``backward_kept``): none from or to the caps of a lung cut by its grid."""
-    _, nearest = tree.query(positions)
+    to_target, nearest = tree.query(positions)
     kept = forward_kept(positions, surf.matchable, nearest, target.matchable, target.view)
     nearest = nearest[kept]
     normals, points, nodes = target.normals[nearest], target.points[nearest], surf.nodes[kept]
-    weights = np.asarray(forward_weights, dtype=float)[kept]
+    weights = np.asarray(forward_weights, dtype=float)
+    if far_forward:
+        weights = weights * np.maximum(1.0, to_target / far_scale_mm) ** far_power
+    weights = weights[kept]
     pulled_from = positions[kept]
     if backward_weights is not None:
         fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
