@@ -555,7 +555,7 @@ def test_hyperelastic_far_power_is_checked_and_reaches_the_step(cases):
 
 def test_masks_only_default_is_distance_hyperelastic_with_a_deformed_hilum(cases):
     """From masks alone (no landmarks) "auto" runs the distance step and then the hyperelastic step
-    with the hilum released, far power 4 (on the forward springs too), one forward-only iteration and
+    with the hilum released, far power 4 (backward springs only), one forward-only iteration and
     its Newton matrix formed every second iteration (all recorded); an explicit hilum and far power
     are kept, and with another fine step the far power stays off."""
     case = cases("lps")
@@ -566,7 +566,7 @@ def test_masks_only_default_is_distance_hyperelastic_with_a_deformed_hilum(cases
     assert (options["fine"], options["hilum"], options["hyperelastic_far_power"]) == (
         "distance-hyperelastic", "deform", pipeline.HYPERELASTIC_FAR_POWER)
     assert info["hilum_released"] and info["far_power"] == 4.0 and "image_rms_HU" in info["distance"]
-    assert info["forward_iterations"] == 1 and len(info["line_search_steps"]) <= 5 and info["far_forward"]
+    assert info["forward_iterations"] == 1 and len(info["line_search_steps"]) <= 5 and not info["far_forward"]
     assert info["newton_matrices"] < len(info["line_search_steps"])  # formed every second iteration
     assert result.summary["mesh"]["inverted_elements"] == 0
     held = pipeline._resolved_options(RegistrationOptions(hilum="fixed", hyperelastic_far_power=0.0), None, None,

@@ -64,9 +64,11 @@ HYPERELASTIC_FORWARD = 4
 #:   and 8.71 / 12.21 mm, three Newton steps fewer;
 #: - refresh 2, the Newton matrix formed every second iteration: HD 2.45 / 1.47 %, TRE 8.72 / 12.23 mm,
 #:   6-7 matrices for 10-11 steps instead of 9-10 for 9-10; every third: HD 2.86 / 1.54 %;
-#: - far_forward, the far power on the forward springs too: HD 1.57 / 1.49 %, TRE 8.72 / 12.20 mm
-#:   (COPD 1's worst point, a strip beside the hilum left 5-8 mm inside the EI lung, now pulls).
-AFTER_DISTANCE = {"forward_iterations": 1, "refresh": 2, "far_forward": True}
+#: - far_forward stays off: the far power on the forward springs too gave COPD 1 / 2 / 3 HD 1.57 /
+#:   1.49 / 1.54 % (from 2.45 / 1.47 / 1.56: COPD 1's worst point, a strip beside the hilum left 5-8
+#:   mm inside the EI lung, then pulls) at the same TRE, but N25 2.34 % (from 2.04) and 91-108 s a
+#:   case instead of 62-81 (its steep springs cut most Newton steps to 1/8-1/4 in the line search).
+AFTER_DISTANCE = {"forward_iterations": 1, "refresh": 2}
 #: the stopping rule: a relative fall of the energy that counts as progress, and how many two-way
 #: iterations in a row without it end the fit (3e-3 and 3 since 2026-12-24, 1e-3 and 4 before: the
 #: real masks' fits stop 1-7 Newton steps earlier with the same surface and TRE; benchmarks/README.md,
