@@ -64,7 +64,7 @@ FINE_METHODS = ("auto", "none", "displacement", "springs", "hyperelastic", "pres
 #: default lattice (benchmarks/README.md, *Real lungs*) it beats the pressure field on every real
 #: case in both the landmark error (COPD 1-3: 8.53 / 12.47 / 3.78 against 10.65 / 13.74 / 4.49 mm)
 #: and the surface (Hausdorff 3.2-4.1 % against 7-9 %), and on the phantoms (r(e_zz) 0.74 against
-#: 0.51, RMS(J) 0.18 against 0.20), in 33-52 s a case on 2 cores.
+#: 0.51, RMS(J) 0.18 against 0.20), in 37-49 s a case on 2 cores.
 MASKS_ONLY_FINE = "distance-hyperelastic"
 #: the fine steps that end with the hyperelastic step (its options, the neo-Hookean material)
 HYPERELASTIC_STEPS = ("hyperelastic", "distance-hyperelastic")
