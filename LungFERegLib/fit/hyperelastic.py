@@ -231,10 +231,10 @@ def fine_hyperelastic(problem: FitProblem, previous: FitResult,
     join); the iterations between solve with the last one, still a descent direction (it is
     positive definite), which the line search takes or shortens (``info["newton_matrices"]``: how
     many). The fixed nodes keep the previous displacement (0 unless shifted); EI vertices that a
-    fixed node matches within the median boundary edge length pull nothing (``spring_planes``). Displacements (n, 3) LPS mm. A
-    previous state that inverts elements (the linear model can, on fine surfaces) is first relaxed
-    around the folded tets toward each lung's rigid motion until none is (``admissible_start``;
-    ``info["start_scale"]``, ``info["start_radius_mm"]``).
+    fixed node matches within the median boundary edge length pull nothing (``spring_planes``).
+    Displacements (n, 3) LPS mm. A previous state that inverts elements (the linear model can, on
+    fine surfaces) is first relaxed around the folded tets toward each lung's rigid motion until
+    none is (``admissible_start``; ``info["start_scale"]``, ``info["start_radius_mm"]``).
 
     release_hilum: the fixed nodes anchor only the coarse fit. Here they join the sliding surface:
     the force the anchor exerted on them in the previous state (their neo-Hookean internal force
