@@ -436,6 +436,9 @@ DEMONS_SWEEP = (
     DemonsSetting("diffeomorphic", field_sigma=2.0, affine_init=False),
     DemonsSetting("diffeomorphic", shrinks=(2, 1), iterations=(50, 25), field_sigma=2.0),
     DemonsSetting("diffeomorphic", iterations=(200, 100, 50), field_sigma=2.0),
+    # the two neighbours of the best at the sweep's edge (added 2026-12-24): more iterations, and sigma 3 with them
+    DemonsSetting("diffeomorphic", iterations=(400, 200, 100), field_sigma=2.0),
+    DemonsSetting("diffeomorphic", iterations=(200, 100, 50), field_sigma=3.0),
     DemonsSetting("diffeomorphic", field_sigma=2.0, update_sigma=1.0),
     DemonsSetting("symmetric", field_sigma=1.0),
     DemonsSetting("symmetric", field_sigma=2.0),
@@ -444,7 +447,7 @@ DEMONS_SWEEP = (
     DemonsSetting("symmetric", iterations=(200, 100, 50), field_sigma=2.0),
 )
 #: the setting the baseline runs: the sweep's best on COPD 1 and 2 (benchmarks/results/validate_real_demons_sweep.md)
-DEMONS_SETTING = DemonsSetting("diffeomorphic", iterations=(200, 100, 50), field_sigma=2.0)
+DEMONS_SETTING = DemonsSetting("diffeomorphic", iterations=(400, 200, 100), field_sigma=2.0)
 DEMONS_FIXED_SETTINGS = ("MaximumUpdateStepLength 0.5, MaximumRMSError 0.02, IntensityDifferenceThreshold 0.001, "
                          "UseImageSpacing on (ITK defaults); pyramid: the SDMs smoothed with a Gaussian of "
                          "shrink/2 mm then sitk.Shrink, the field upsampled between levels by sitk.Resample "
