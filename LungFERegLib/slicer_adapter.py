@@ -585,15 +585,25 @@ def field_spacing_from_gui(spacing_mm: float, fine_method: str, ei_ct_selected: 
     return float(spacing_mm)
 
 
+def _gui_hyperelastic_step(fine_method: str, ei_ct_selected: bool) -> tuple[bool, str, str]:
+    """Whether the module's fine-step choice runs a hyperelastic step (auto does without an EI CT
+    volume: distance-hyperelastic, or hyperelastic with landmarks), the step it runs as far as the
+    GUI can tell, and the reason to quote when auto chose the image step."""
+    from .pipeline import HYPERELASTIC_STEPS
+
+    if fine_method == "auto" and ei_ct_selected:
+        return False, "image", " (auto chooses it because an EI CT volume is selected)"
+    return fine_method in (*HYPERELASTIC_STEPS, "auto"), fine_method, ""
+
+
 def hyperelastic_iterations_from_gui(iterations: int, fine_method: str, ei_ct_selected: bool = False) -> int | None:
     """The module's "Hyperelastic iterations" (0 = automatic) ->
     ``RegistrationOptions.hyperelastic_iterations``. Raises InputError, worded for the GUI, when a
     number is set but the fine step is not a hyperelastic one (auto is one without an EI CT volume)."""
     if iterations <= 0:
         return None
-    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
-    if fine not in ("hyperelastic", "distance-hyperelastic", "auto"):
-        why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
+    hyperelastic, fine, why = _gui_hyperelastic_step(fine_method, ei_ct_selected)
+    if not hyperelastic:
         raise InputError(f"hyperelastic iterations are set but the fine step is '{fine}'{why}: set the fine "
                          "step to hyperelastic, or the iterations to 0")
     return int(iterations)
@@ -604,14 +614,13 @@ def far_power_from_gui(power: float, fine_method: str, ei_ct_selected: bool) -> 
     the power with a hyperelastic fine step (auto is one without an EI CT volume: distance-hyperelastic,
     or hyperelastic with landmarks); with another step None (the library's: none) when the box holds
     its default or 0, else InputError, worded for the GUI."""
-    from .pipeline import HYPERELASTIC_FAR_POWER, HYPERELASTIC_STEPS
+    from .pipeline import HYPERELASTIC_FAR_POWER
 
-    fine = "image" if fine_method == "auto" and ei_ct_selected else fine_method
-    if fine in (*HYPERELASTIC_STEPS, "auto"):
+    hyperelastic, fine, why = _gui_hyperelastic_step(fine_method, ei_ct_selected)
+    if hyperelastic:
         return float(power)
     if power in (0.0, HYPERELASTIC_FAR_POWER):
         return None
-    why = " (auto chooses it because an EI CT volume is selected)" if fine_method == "auto" else ""
     raise InputError(f"a hyperelastic far-point power of {power:g} is set but the fine step is '{fine}'{why}: set "
                      f"the fine step to hyperelastic or distance-hyperelastic, or the power back to "
                      f"{HYPERELASTIC_FAR_POWER:g}")
