@@ -157,14 +157,15 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
     fully at 2r (linearly in between), so that it pulls the node to the vertex. None: planes only.
     Only the correspondences that count have springs (``field_of_view.forward_kept``,
     ``backward_kept``): none from or to the caps of a lung cut by its grid."""
+    def far_stiffened(weights: np.ndarray, distance: np.ndarray) -> np.ndarray:  # far_power's rule, both ways
+        return np.asarray(weights, dtype=float) * np.maximum(1.0, distance / far_scale_mm) ** far_power
+
     to_target, nearest = tree.query(positions)
     kept = forward_kept(positions, surf.matchable, nearest, target.matchable, target.view)
     nearest = nearest[kept]
     normals, points, nodes = target.normals[nearest], target.points[nearest], surf.nodes[kept]
-    weights = np.asarray(forward_weights, dtype=float)
-    if far_forward:
-        weights = weights * np.maximum(1.0, to_target / far_scale_mm) ** far_power
-    weights = weights[kept]
+    weights = (far_stiffened(forward_weights, to_target) if far_forward
+               else np.asarray(forward_weights, dtype=float))[kept]
     pulled_from = positions[kept]
     if backward_weights is not None:
         fixed = np.empty((0, 3)) if fixed_positions is None else np.asarray(fixed_positions, dtype=float)
@@ -173,7 +174,7 @@ def spring_planes(positions: np.ndarray, surf: SurfaceNodes, target: TargetSurfa
         if len(fixed):
             to_fixed, _ = cKDTree(fixed).query(target.points)
             free &= ~((to_fixed < to_free) & (to_fixed <= fixed_reach_mm))
-        backward = np.asarray(backward_weights, dtype=float) * np.maximum(1.0, to_free / far_scale_mm) ** far_power
+        backward = far_stiffened(backward_weights, to_free)
         normals = np.vstack([normals, target.normals[free]])
         points = np.vstack([points, target.points[free]])
         nodes = np.concatenate([nodes, surf.nodes[pulled[free]]])
