@@ -4,7 +4,7 @@ with ``--hilum translate`` / ``deform``; ``+farP`` (hyperelastic only, where all
 ``--hyperelastic-far-power P``. Shared by fine_methods.py and validate_real.py."""
 from __future__ import annotations
 
-from LungFERegLib.pipeline import FINE_METHODS
+from LungFERegLib.pipeline import FINE_METHODS, HYPERELASTIC_STEPS
 
 HILUM_SUFFIXES = {"": "fixed", "shift": "translate", "deform": "deform"}  # "": a bare trailing "+"
 
@@ -19,7 +19,7 @@ def parse_method(label: str, far_power: bool = True) -> tuple[str, str, float]:
         raise ValueError(f"{label!r}: unknown fine method {fine!r}")
     if len(hilum) > 1 or any(s not in HILUM_SUFFIXES for s in hilum):
         raise ValueError(f"{label!r}: at most one of +shift, +deform")
-    if far and (not far_power or len(far) > 1 or fine not in ("hyperelastic", "distance-hyperelastic")):
+    if far and (not far_power or len(far) > 1 or fine not in HYPERELASTIC_STEPS):
         raise ValueError(f"{label!r}: one +farP, after hyperelastic only" if far_power else
                          f"{label!r}: no +farP here (use --hyperelastic-far-power)")
     try:

@@ -58,7 +58,7 @@ from method_labels import parse_method  # noqa: E402
 from LungFERegLib import distance, masks, mesh_io, meshing, runner, surfaces  # noqa: E402
 from LungFERegLib import field_of_view as fov  # noqa: E402
 from LungFERegLib.io import InputError, geometry_of, read_image, read_mask  # noqa: E402
-from LungFERegLib.pipeline import FINE_METHODS, RegistrationOptions  # noqa: E402
+from LungFERegLib.pipeline import FINE_METHODS, HYPERELASTIC_STEPS, RegistrationOptions  # noqa: E402
 from LungFERegLib.registration_fields import field_strain  # noqa: E402
 from LungFERegLib.resample import sample_field  # noqa: E402
 
@@ -158,8 +158,8 @@ def fe_run(ee: Path, ei: Path, out: Path, fine: str, target_tets: int | None, re
         mask, geometry = read_mask(ee)
         clean, _ = masks.clean_lung_mask(mask, geometry)
         size = meshing.default_mesh_size(clean, geometry, target_tets=target_tets)
-    iterations = hyperelastic_iterations if fine in ("hyperelastic", "distance-hyperelastic") else None
-    power = far_power if fine in ("hyperelastic", "distance-hyperelastic") else 0.0
+    iterations = hyperelastic_iterations if fine in HYPERELASTIC_STEPS else None
+    power = far_power if fine in HYPERELASTIC_STEPS else 0.0
     options = RegistrationOptions(mesh_size_mm=size, fine=fine, hilum=hilum, mesher=mesher,
                                   surface_mesh_size_mm=surface_size_mm, hyperelastic_iterations=iterations,
                                   hyperelastic_far_power=power).validated()
