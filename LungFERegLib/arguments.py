@@ -20,6 +20,7 @@ def options_from_args(args: argparse.Namespace):
                                fit_hu_offset=args.fit_hu_offset,
                                regional_moduli_kpa=tuple(getattr(args, "regional_E", None) or ()),
                                field_spacing_mm=args.field_spacing, material=args.material,
+                               strain_volumes=args.strain_volumes,
                                mesher=args.mesher, surface_mesh_size_mm=args.surface_mesh_size,
                                hyperelastic_iterations=args.hyperelastic_iterations,
                                hyperelastic_far_power=args.hyperelastic_far_power,
@@ -44,7 +45,7 @@ RUN_EPILOG = """choosing a fit:
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """Add the fit options (``--mesh-size`` ... ``--quiet``) of run, demo and batch."""
     from .meshing import MESHERS
-    from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS
+    from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS, STRAIN_VOLUMES
 
     p.add_argument("--mesh-size", type=float, default=None, metavar="MM",
                    help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets)")
@@ -70,6 +71,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="linear (default): the fit's linear-elastic solution and stress; neo-hookean: keep the "
                         "fitted surface, re-solve the interior with a compressible neo-Hookean model (large "
                         "strain) and report its Cauchy stress (slower: Newton iterations)")
+    p.add_argument("--strain-volumes", choices=STRAIN_VOLUMES, default="nodal",
+                   help="strain, J and stress volumes on the CT grid: nodal (default): each tet's value averaged "
+                        "at its nodes (volume weighted) and interpolated linearly, a smooth field; element: each "
+                        "voxel takes its tet's constant value. The mesh files keep the per-tet values either way")
     p.add_argument("--field-spacing", type=float, default=None, metavar="MM",
                    help="pressure-field step: spacing of its traction basis in mm (default: 2.5 mesh sizes or "
                         "12 %% of the lung height, the larger); finer fits the surface closer, slower")

@@ -35,13 +35,15 @@ FRAME_WRITERS = 4
 
 
 def gridded_frames(mesh: TetMesh, frames: list[Frame], geometry: ImageGeometry, fill_margin_mm: float,
-                   fields=tuple(FRAME_VOLUMES), convert=None):
+                   fields=tuple(FRAME_VOLUMES), convert=None, strain_volumes: str = "nodal"):
     """Yield (frame, inside (k, j, i) bool, displacement (k, j, i, 3) float32 LPS mm, the per-tet
     ``fields`` as float32 volumes built on lookup) for each frame on ``geometry``. The voxel centres
     are located in the EE mesh once; each frame's displacement is interpolated there and filled
     outside the lung like the main output (nearest lung voxel within fill_margin_mm of the lung's
     box); one frame is on the grid at a time. convert: applied to the {field: (m,)} dict first (e.g.
-    ``slicer_adapter.strain_to_ras``)."""
+    ``slicer_adapter.strain_to_ras``). strain_volumes: "nodal" (the per-tet values averaged at the
+    nodes and interpolated, ``resample.nodal_average``) or "element" (each voxel its tet's value),
+    as ``pipeline.STRAIN_VOLUMES``."""
     shape = tuple(geometry.array_shape)
     flat, tet, weights = resample.locate_inside(mesh, geometry)
     inside = np.zeros(shape, dtype=bool)
@@ -51,13 +53,20 @@ def gridded_frames(mesh: TetMesh, frames: list[Frame], geometry: ImageGeometry, 
         grid_u = resample.interpolate_inside(mesh, frame.displacement, shape, flat, tet, weights, np.float32)
         grid_u = resample.fill_outside_nearest(grid_u, inside, geometry, box_margin=margin)
         values = {c: frame.element_strain[c] for c in fields}
-        cells = resample.GriddedCellFields(shape, flat, tet, convert(values) if convert else values, np.float32)
+        values = convert(values) if convert else values
+        if strain_volumes == "nodal":
+            cells = resample.GriddedNodeFields(shape, flat, tet, weights, mesh.tets,
+                                               {c: resample.nodal_average(mesh, v) for c, v in values.items()},
+                                               np.float32)
+        else:
+            cells = resample.GriddedCellFields(shape, flat, tet, values, np.float32)
         yield frame, inside, grid_u, cells
         del grid_u, cells
 
 
 def write_frames(folder: Path, mesh: TetMesh, frames: list[Frame], table: list[dict], geometry: ImageGeometry,
-                 fill_margin_mm: float, model: str, progress: Progress = None) -> list[Path]:
+                 fill_margin_mm: float, model: str, progress: Progress = None,
+                 strain_volumes: str = "nodal") -> list[Path]:
     """Write ``folder`` (created) with frame_NN/ for every frame, frames.json, frames.csv and
     mesh.pvd. The voxel centres are located in the EE mesh once; each frame's displacement is
     interpolated there and filled outside the lung like the main output (nearest lung voxel within
@@ -67,7 +76,8 @@ def write_frames(folder: Path, mesh: TetMesh, frames: list[Frame], table: list[d
     folder.mkdir()
     written = []
     with ThreadPoolExecutor(max_workers=thread_budget(FRAME_WRITERS), thread_name_prefix="lungfereg-frames") as pool:
-        for n, (frame, inside, grid_u, cells) in enumerate(gridded_frames(mesh, frames, geometry, fill_margin_mm),
+        for n, (frame, inside, grid_u, cells) in enumerate(gridded_frames(mesh, frames, geometry, fill_margin_mm,
+                                                                          strain_volumes=strain_volumes),
                                                            start=1):
             sub = folder / frame.dir
             sub.mkdir()

@@ -114,7 +114,8 @@ def _write_frames(result: RegistrationResult, folder: Path) -> None:
 
     model = "neo-hookean" if result.summary["options"]["material"] == "neo-hookean" else "linear"
     write_frames(folder / "frames", result.ee_mesh, result.frames, result.summary["frames"],
-                 result.reference_geometry, FILL_MARGIN_MM, model)
+                 result.reference_geometry, FILL_MARGIN_MM, model,
+                 strain_volumes=result.summary["options"]["strain_volumes"])
 
 
 def _write_meshes(result: RegistrationResult, folder: Path, export_suffixes: tuple[str, ...]) -> None:

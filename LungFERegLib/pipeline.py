@@ -101,6 +101,11 @@ HYPERELASTIC_FAR_POWER = 4.0
 #: the linear solution), after the image step the fitted displacement is kept as it is (its
 #: interior comes from the CTs, which a re-solve would discard).
 MATERIALS = ("linear", "neo-hookean")
+#: How the strain and stress volumes on the grid are made from the per-tet values: "nodal" averages
+#: them at the nodes (volume weighted, ``resample.nodal_average``) and interpolates linearly, a
+#: smooth recovered field closer to a smooth truth; "element" gives each voxel its tet's constant
+#: value. The mesh files keep the per-tet values either way.
+STRAIN_VOLUMES = ("nodal", "element")
 
 
 @dataclass(frozen=True)
@@ -126,6 +131,7 @@ class RegistrationOptions:
     # Finer fits the surface closer (more load patterns, slower) but lets the loads vary faster.
     field_spacing_mm: float | None = None
     material: str = "linear"  # one of MATERIALS: the interior and the stress reported
+    strain_volumes: str = "nodal"  # one of STRAIN_VOLUMES: the gridded strain (and stress) volumes
     # one of meshing.MESHERS: "stuffing" (uniform BCC lattice of mesh_size_mm) or "gmsh" (graded:
     # boundary triangles of surface_mesh_size_mm, None: a third of mesh_size_mm; optional package)
     mesher: str = "stuffing"
@@ -159,6 +165,8 @@ class RegistrationOptions:
             raise InputError(f"unknown hilum mode {self.hilum!r}; choose {', '.join(HILUM_MODES)}")
         if self.material not in MATERIALS:
             raise InputError(f"unknown material {self.material!r}; choose {' or '.join(MATERIALS)}")
+        if self.strain_volumes not in STRAIN_VOLUMES:
+            raise InputError(f"unknown strain volumes {self.strain_volumes!r}; choose {' or '.join(STRAIN_VOLUMES)}")
         if self.load_basis not in ("regional", "paper"):
             raise InputError(f"unknown load basis {self.load_basis!r}; choose regional or paper")
         if self.mesh_size_mm is not None and self.mesh_size_mm <= 0:
@@ -227,7 +235,8 @@ class RegistrationResult:
     reference_geometry: output grid. grid_displacement: (k, j, i, 3) float32 on it, outside the
     mesh the value of the nearest inside voxel (edge values beyond FILL_MARGIN_MM around the
     lung's box); grid_strain: mapping name -> (k, j, i) float32, 0 outside the lung, each volume
-    built when looked up (``resample.GriddedCellFields``: look a volume up once and keep it);
+    built when looked up (``resample.GriddedNodeFields``, the nodal average interpolated, or with
+    ``strain_volumes="element"`` ``resample.GriddedCellFields``: look a volume up once and keep it);
     grid_lung_mask: (k, j, i) bool. grid_strain also holds ``GRID_STRESS`` (kPa).
     ei_surface_points (p, 3) / ei_surface_triangles (t, 3): the true EI surface.
     surface_distance_mm: (n_boundary_nodes,) predicted-EI boundary node -> true EI surface.
@@ -248,7 +257,7 @@ class RegistrationResult:
     element_strain: dict[str, np.ndarray]
     reference_geometry: ImageGeometry
     grid_displacement: np.ndarray
-    grid_strain: resample.GriddedCellFields
+    grid_strain: resample.GriddedCellFields  # or its subclass GriddedNodeFields
     grid_lung_mask: np.ndarray
     ei_surface_points: np.ndarray
     ei_surface_triangles: np.ndarray
@@ -648,7 +657,8 @@ def register(
                                      characteristic_length_mm=lungs.height_mm, pred_kept=node_real, true_kept=ei_real)
     node_distance = errors.pop("per_node_mm")
     stages.start("resampling")
-    inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry)
+    inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry,
+                                             options.strain_volumes)
     stages.start("frames")
     frames = _frames(mesh, u, boundary, element_E, options, stages.sub)
     timings = stages.finish()
@@ -859,15 +869,16 @@ def _frames(mesh: TetMesh, u: np.ndarray, boundary: regions.BoundaryRegions, ele
 
 
 def _resampled(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stress: dict,
-               reference_geometry: ImageGeometry):
+               reference_geometry: ImageGeometry, strain_volumes: str = "nodal"):
     """Resampling stage: (voxels inside the mesh (k, j, i) bool, the displacement (k, j, i, 3)
-    float32 LPS mm on the reference grid, the strain and ``GRID_STRESS`` volumes built when used)."""
+    float32 LPS mm on the reference grid, the strain and ``GRID_STRESS`` volumes built when used,
+    as ``strain_volumes`` (one of ``STRAIN_VOLUMES``) says)."""
     # float32 on the grid (what the files hold): a clinical CT grid has ~10^8 voxels; the strain
     # volumes stay compact (resample.GriddedCellFields) and are built one at a time when used
     inside, point_grid, grid_strain = resample.mesh_to_grid(
         mesh, reference_geometry, {"displacement": u},
         {**element_strain, **{name: element_stress[name] for name in GRID_STRESS}}, cell_dtype=np.float32,
-        point_dtype=np.float32)
+        point_dtype=np.float32, recover_cell_fields=strain_volumes == "nodal")
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")
@@ -893,6 +904,7 @@ def _summary(options: RegistrationOptions, lungs: _Lungs, meshed: _Meshed, probl
                     "solver_backend": problem.solver.backend, "smoothing_mm": meshed.smoothing_mm,
                     "hilum": options.hilum, "fit_hu_offset": options.fit_hu_offset,
                     "regional_E_kPa": regional, "material": options.material, "material_info": material_info,
+                    "strain_volumes": options.strain_volumes,
                     "field_spacing_mm": options.field_spacing_mm, "mesher": options.mesher,
                     "surface_mesh_size_mm": meshed.surface_size_mm,
                     "hyperelastic_iterations": options.hyperelastic_iterations,

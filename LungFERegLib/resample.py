@@ -23,7 +23,7 @@ from vtkmodules.util import numpy_support
 from . import vtk_imports as vtk
 from .geometry import ImageGeometry
 from .io import InputError
-from .mesh import TetMesh, face_neighbours
+from .mesh import TetMesh, face_neighbours, tet_signed_volumes
 from .mesh_io import to_unstructured_grid
 
 #: Probe tolerance in voxel-index units for VTK's search (VTK's tet test itself accepts points up to
@@ -193,7 +193,11 @@ class GriddedCellFields(Mapping):
 
     def inside_values(self, name: str) -> np.ndarray:
         """(v,) or (v, c) values of field ``name`` at the inside voxels (flat order)."""
-        return self._fields[name][self.tet_of_voxel].astype(self.dtype, copy=False)
+        return self._values_at(name, np.arange(len(self.flat)))
+
+    def _values_at(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """Field ``name`` at the inside voxels ``rows`` (indices into ``flat``): their tets' values."""
+        return self._fields[name][self.tet_of_voxel[rows]].astype(self.dtype, copy=False)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self._scattered(self.inside_values(name), self.flat, self.shape)
@@ -214,15 +218,50 @@ class GriddedCellFields(Mapping):
         rest = [a for a in range(3) if a != axis]
         plane_shape = (self.shape[rest[0]], self.shape[rest[1]])
         plane_flat = np.ravel_multi_index((coordinates[rest[0]], coordinates[rest[1]]), plane_shape)
-        tets = self.tet_of_voxel[on]
-        return {name: self._scattered(self._fields[name][tets].astype(self.dtype, copy=False), plane_flat, plane_shape)
-                for name in names}
+        rows = np.flatnonzero(on)
+        return {name: self._scattered(self._values_at(name, rows), plane_flat, plane_shape) for name in names}
 
     def __iter__(self) -> Iterator[str]:
         return iter(self._fields)
 
     def __len__(self) -> int:
         return len(self._fields)
+
+
+class GriddedNodeFields(GriddedCellFields):
+    """Per-node fields on a grid, kept compact like ``GriddedCellFields`` (same interface): each
+    inside voxel keeps its containing tet and barycentric weights, and a lookup interpolates the
+    field's node values linearly there. ``recovered_cell_fields`` makes one from per-tet fields."""
+
+    def __init__(self, shape: tuple[int, int, int], flat: np.ndarray, tet_of_voxel: np.ndarray, weights: np.ndarray,
+                 tets: np.ndarray, fields: dict[str, np.ndarray], dtype: type = np.float64) -> None:
+        super().__init__(shape, flat, tet_of_voxel, fields, dtype)
+        self.weights, self.tets = np.asarray(weights, dtype=np.float32), np.asarray(tets)
+
+    def _values_at(self, name: str, rows: np.ndarray) -> np.ndarray:
+        values = self._fields[name]
+        out = np.empty((len(rows),) + values.shape[1:], dtype=self.dtype)
+        for start in range(0, len(rows), INTERPOLATION_CHUNK):  # bounds the (v, 4, c) gather
+            part = rows[start:start + INTERPOLATION_CHUNK]
+            out[start:start + len(part)] = np.einsum("va,va...->v...", self.weights[part].astype(float),
+                                                     values[self.tets[self.tet_of_voxel[part]]])
+        return out
+
+
+def nodal_average(mesh: TetMesh, cell_values: np.ndarray) -> np.ndarray:
+    """Node values (n,) or (n, c) of per-tet values (m,) or (m, c): at each node, the average over
+    the tets that share it, weighted by their volumes (the lumped L2 projection of the piecewise
+    constant field onto linear ones). Exact for a constant field; for the element strain of a
+    smooth displacement it is a recovered strain, of second order inside a regular mesh where the
+    element values are of first order. Inverted tets count by their |volume|."""
+    values = np.asarray(cell_values, dtype=float)
+    volume = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
+    nodes = mesh.tets.ravel()
+    total = np.bincount(nodes, weights=np.repeat(volume, 4), minlength=mesh.n_nodes)
+    columns = values.reshape(len(values), -1)
+    averaged = np.column_stack([np.bincount(nodes, weights=np.repeat(volume * column, 4), minlength=mesh.n_nodes)
+                                for column in columns.T]) / np.where(total > 0, total, 1.0)[:, None]
+    return averaged.reshape((mesh.n_nodes,) + values.shape[1:])
 
 
 def interpolate_inside(mesh: TetMesh, values: np.ndarray, shape: tuple[int, int, int], flat: np.ndarray,
@@ -247,18 +286,20 @@ def mesh_to_grid(
     progress: Callable[[float, str], None] | None = None,
     cell_dtype: type = np.float64,
     point_dtype: type = np.float64,
+    recover_cell_fields: bool = False,
 ) -> tuple[np.ndarray, dict[str, np.ndarray], GriddedCellFields]:
     """Resample mesh fields onto the voxel centres of a grid (mesh points and vector fields in LPS
     mm, like the geometry; arrays returned in (k, j, i[, c]) order).
 
     point_fields: name -> (n,) or (n, c) node values (e.g. displacement (n, 3) mm), interpolated
     linearly inside the containing tet (barycentric, exact for P1 fields).
-    cell_fields: name -> (m,) or (m, c) per-tet values (e.g. strain), the containing tet's value.
+    cell_fields: name -> (m,) or (m, c) per-tet values (e.g. strain), the containing tet's value;
+    with ``recover_cell_fields``, their ``nodal_average`` interpolated linearly instead (smooth).
     progress: optional progress(fraction, message) callback. cell_dtype / point_dtype: dtypes of
     the gridded fields (float32 halves their memory).
     Returns (inside (k, j, i) bool, point fields name -> (k, j, i[, c]) arrays, cell fields as a
-    ``GriddedCellFields`` mapping name -> (k, j, i[, c]), each volume built when looked up);
-    every gridded value is 0 outside the mesh.
+    ``GriddedCellFields`` (or ``GriddedNodeFields``) mapping name -> (k, j, i[, c]), each volume
+    built when looked up); every gridded value is 0 outside the mesh.
     """
     report = progress or (lambda fraction, message: None)
     _check_mesh(mesh)
@@ -278,7 +319,12 @@ def mesh_to_grid(
     inside.reshape(-1)[flat] = True
     gridded_points = {name: interpolate_inside(mesh, values, shape, flat, tid, weights, point_dtype)
                       for name, values in point_fields.items()}
-    gridded_cells = GriddedCellFields(shape, flat, tid, cell_fields, cell_dtype)
+    if recover_cell_fields:
+        gridded_cells = GriddedNodeFields(shape, flat, tid, weights, mesh.tets,
+                                          {name: nodal_average(mesh, values) for name, values in cell_fields.items()},
+                                          cell_dtype)
+    else:
+        gridded_cells = GriddedCellFields(shape, flat, tid, cell_fields, cell_dtype)
     report(1.0, f"resampling: {int(inside.sum())} voxels inside the mesh")
     return inside, gridded_points, gridded_cells
 

@@ -335,7 +335,8 @@ def frame_grids(result, fields: Iterable[str] = FRAME_VOLUME_OUTPUTS, include_ee
     ee = Frame(0, zero, strain_measures(np.zeros((mesh.n_tets, 3, 3))), 0.0, volume, volume, 0.0)
     frames = ([ee] if include_ee and result.frames else []) + list(result.frames)
     for frame, _, u, cells in gridded_frames(mesh, frames, result.reference_geometry, FILL_MARGIN_MM, tuple(fields),
-                                             convert=strain_to_ras):
+                                             convert=strain_to_ras,
+                                             strain_volumes=result.summary["options"]["strain_volumes"]):
         yield frame, u, cells
 
 

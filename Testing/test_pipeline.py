@@ -684,6 +684,27 @@ def test_accuracy_regression_guard(runs, cases):
     assert acc["J"]["mean_error"] == pytest.approx(0.0, abs=0.1)
 
 
+def test_the_nodal_strain_volumes_are_the_default_and_closer_to_the_truth_than_the_element_ones(runs, cases):
+    """The default grid strain is the element strain averaged at the nodes and interpolated
+    (``resample.nodal_average``): on the phantom it correlates better with the smooth true strain
+    than each voxel's own tet value (``strain_volumes="element"``), with the same lung-mean J;
+    an unknown choice is refused."""
+    result = runs("lps", 1.5, "pressure-field")
+    case = cases("lps")
+    assert result.summary["options"]["strain_volumes"] == "nodal"
+    assert isinstance(result.grid_strain, resample.GriddedNodeFields)
+    fields = {c: result.element_strain[c] for c in (*TENSOR_COMPONENTS, "J")}
+    _, _, element = resample.mesh_to_grid(result.ee_mesh, case.geometry, cell_fields=fields)
+    lung = result.grid_lung_mask & case.ee_mask
+    nodal_acc = accuracy.strain_accuracy(result.grid_strain, case.truth_strain, lung)
+    element_acc = accuracy.strain_accuracy(element, case.truth_strain, lung)
+    for c in ("xx", "yy", "zz", "J"):
+        assert nodal_acc[c]["pearson_r"] > element_acc[c]["pearson_r"], c
+    assert nodal_acc["J"]["mean_error"] == pytest.approx(element_acc["J"]["mean_error"], abs=0.01)
+    with pytest.raises(InputError, match="strain volumes 'smooth'; choose nodal or element"):
+        RegistrationOptions(strain_volumes="smooth").validated()
+
+
 def test_a_bad_thread_variable_is_refused_before_any_work(cases, monkeypatch):
     case = cases("lps")
     monkeypatch.setenv("LUNGFEREG_THREADS", "many")

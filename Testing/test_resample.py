@@ -7,7 +7,9 @@ from scipy.spatial.transform import Rotation
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, tet_signed_volumes
-from LungFERegLib.resample import fill_outside_nearest, locate_voxels, mesh_to_grid, sample_field
+from LungFERegLib import fem
+from LungFERegLib.resample import fill_outside_nearest, locate_voxels, mesh_to_grid, nodal_average, sample_field
+from LungFERegLib.strain import linear_strain
 
 BOX_LO = np.array([-7.3, -5.1, -4.2])
 BOX_HI = np.array([6.2, 5.7, 3.9])
@@ -100,15 +102,21 @@ def test_locate_voxels_gives_containing_tet_and_valid_barycentrics():
 
 
 
-def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume():
+@pytest.mark.parametrize("recover", [False, True])
+def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume(recover, monkeypatch):
     """``GriddedCellFields.plane`` (the report's slices, no volume built) against the built volume,
     along each numpy axis, through the middle and at the edges of the grid (planes with and without
-    inside voxels), for a scalar and a 2-component field."""
+    inside voxels), for a scalar and a 2-component field; the same for ``GriddedNodeFields`` (the
+    recovered, interpolated fields), whose lookups go in chunks."""
+    from LungFERegLib import resample
+
+    monkeypatch.setattr(resample, "INTERPOLATION_CHUNK", 53)
     mesh = box_mesh(BOX_LO, BOX_HI, (5, 4, 3))
     geometry = centred_grid(GRIDS["oblique"], size=(24, 20, 16), spacing=(0.9, 1.1, 1.3))
     ids = np.arange(mesh.n_tets, dtype=float)
     _, _, cells = mesh_to_grid(mesh, geometry, cell_fields={"id": ids + 1, "pair": np.stack([ids, -ids], axis=1)},
-                               cell_dtype=np.float32)
+                               cell_dtype=np.float32, recover_cell_fields=recover)
+    assert isinstance(cells, resample.GriddedNodeFields) == recover
     volumes = {name: cells[name] for name in ("id", "pair")}
     nonempty = 0
     for axis in range(3):
@@ -120,6 +128,63 @@ def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume():
                 np.testing.assert_array_equal(planes[name], expected)
             nonempty += bool(planes["id"].any())
     assert 3 <= nonempty < 9  # the middle planes cut the box, some edge planes miss it
+
+def quadratic_displacement(points: np.ndarray) -> np.ndarray:
+    """A smooth displacement (n, 3) mm with a linearly varying strain, at LPS points (n, 3)."""
+    x, y, z = points.T
+    return np.stack([0.01 * x * x + 0.02 * y * z, 0.015 * y * y - 0.01 * x * z, 0.02 * z * z + 0.01 * x * y], axis=1)
+
+
+def quadratic_strain(points: np.ndarray) -> np.ndarray:
+    """The exact small strain (n, 3, 3) of ``quadratic_displacement`` at points (n, 3)."""
+    x, y, z = points.T
+    gradient = np.zeros((len(points), 3, 3))
+    gradient[:, 0] = np.stack([0.02 * x, 0.02 * z, 0.02 * y], axis=1)
+    gradient[:, 1] = np.stack([-0.01 * z, 0.03 * y, -0.01 * x], axis=1)
+    gradient[:, 2] = np.stack([0.01 * y, 0.01 * x, 0.04 * z], axis=1)
+    return linear_strain(gradient)
+
+
+def test_the_nodal_average_keeps_a_constant_field_and_the_strain_of_an_affine_displacement():
+    """On an oblique, anisotropic grid: the recovered strain of an affine displacement is its
+    exact constant strain at every inside voxel, as the element strain is; the average of a
+    constant is that constant at every node, and it weighs the tets by volume."""
+    mesh = box_mesh(BOX_LO, BOX_HI, (5, 4, 3))
+    strain = linear_strain(fem.displacement_gradient(mesh, mesh.points @ AFFINE_A.T + AFFINE_B)).reshape(-1, 9)
+    np.testing.assert_allclose(nodal_average(mesh, strain), np.tile(linear_strain(AFFINE_A).ravel(), (mesh.n_nodes, 1)),
+                               atol=1e-14)
+    inside, _, cells = mesh_to_grid(mesh, centred_grid(GRIDS["reflected"]), cell_fields={"e": strain},
+                                    recover_cell_fields=True)
+    assert inside.sum() > 1000
+    np.testing.assert_allclose(cells["e"][inside], np.tile(linear_strain(AFFINE_A).ravel(), (inside.sum(), 1)),
+                               atol=1e-13)
+    # one node shared by a big and a small tet: the average leans to the big one
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, -3.0]])
+    two = TetMesh(points, np.array([[0, 1, 2, 3], [0, 2, 1, 4]]))
+    assert nodal_average(two, np.array([1.0, 5.0]))[0] == pytest.approx((1 * 1 + 5 * 3) / 4)
+
+
+def test_the_recovered_strain_converges_faster_than_the_element_strain():
+    """A quadratic displacement on a box mesh refined twice (each time every edge halved): the
+    element strain's error at the voxel centres halves (first order), the recovered strain's is
+    smaller at every size and falls faster (its boundary nodes keep it below second order)."""
+    geometry = centred_grid(GRIDS["oblique"], size=(40, 36, 30), spacing=(0.4, 0.45, 0.35))
+    centres = geometry.voxel_centres_lps()
+    errors = []
+    for n in (1, 2, 4):
+        mesh = box_mesh(BOX_LO, BOX_HI, (4 * n, 4 * n, 3 * n))
+        strain = linear_strain(fem.displacement_gradient(mesh, quadratic_displacement(mesh.points))).reshape(-1, 9)
+        row = []
+        for recover in (False, True):
+            inside, _, cells = mesh_to_grid(mesh, geometry, cell_fields={"e": strain}, recover_cell_fields=recover)
+            truth = quadratic_strain(centres[inside]).reshape(-1, 9)
+            row.append(np.sqrt(np.mean((cells["e"][inside] - truth) ** 2)))
+        errors.append(row)
+    element, recovered = np.array(errors).T
+    assert np.all(recovered < 0.7 * element)
+    assert np.all(element[:-1] / element[1:] < 2.1)  # measured 2.00, 2.00
+    assert np.all(recovered[:-1] / recovered[1:] > 2.5)  # measured 2.75, 2.80
+
 
 def test_a_flat_tet_in_the_mesh_does_not_break_the_lookup():
     """A zero-volume tet (four nodes of one face plane) holds no voxel centre; the others are
