@@ -244,7 +244,7 @@ class LungFERegParameterNode:
     solver: Solver = Solver.AUTO
     greenLagrange: bool = True
     hilum: Hilum = Hilum.AUTO
-    fitHuOffset: bool = False
+    fitHuOffset: bool = True
     outputPrefix: str = "LungFEReg"
     createStrainVolumes: bool = True
     createModels: bool = True

@@ -97,10 +97,11 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                         "translate, then the hyperelastic step lets the hilum follow the EI surface too (needs "
                         "--fine hyperelastic); auto (default): translate with the image step (both CTs), deform "
                         "with distance-hyperelastic (the masks-only default), else fixed")
-    p.add_argument("--fit-hu-offset", action="store_true",
-                   help="image step: also fit one HU offset of the EI CT against the EE CT, for scans from "
-                        "different scanners or protocols (mass preservation reads absolute HU; the summary "
-                        "reports the offset the fit would take either way)")
+    p.add_argument("--fit-hu-offset", action=argparse.BooleanOptionalAction, default=True,
+                   help="image step: also fit one HU offset of the EI CT against the EE CT (default on), for "
+                        "scans from different scanners or protocols: mass preservation reads absolute HU, so an "
+                        "offset would pass for volume change. --no-fit-hu-offset holds the CTs' own HU (the "
+                        "summary reports the offset the fit would take either way)")
     p.add_argument("--landmark-weight", type=float, default=DEFAULT_LANDMARK_WEIGHT, metavar="W",
                    help="matched landmarks (--landmarks-ee/--landmarks-ei, or the manifest's columns): each pulls "
                         "with a spring of W times E times the mesh size (a boundary node's surface spring is about "

@@ -123,7 +123,9 @@ class RegistrationOptions:
     smoothing_mm: float | None = None
     allow_inverted: bool = False  # keep a result with inverted elements instead of failing
     hilum: str = "auto"  # one of HILUM_MODES: the fixed region stays put, each lung may shift, or also deform
-    fit_hu_offset: bool = False  # image step: also fit one HU offset of the EI CT (scans not calibrated alike)
+    # image step: also fit one HU offset of the EI CT (scans not calibrated alike); on calibrated pairs
+    # it finds well under 1 HU and changes nothing measurable, on an offset pair it removes the J bias
+    fit_hu_offset: bool = True
     # regional stiffness: ((label, E kPa), ...) for the labels of the stiffness label map given to
     # register(); tets elsewhere keep youngs_modulus_kpa
     regional_moduli_kpa: tuple[tuple[int, float], ...] = ()

@@ -253,11 +253,13 @@ def test_a_sample_of_the_lung_voxels_recovers_the_same_strain(affine_case, image
     assert rms_J < 0.03, rms_J
 
 
-def test_an_hu_offset_between_the_scans_is_reported_and_with_fit_hu_offset_fitted(affine_case, image_run, caplog):
+def test_an_hu_offset_between_the_scans_is_fitted_by_default_and_reported_without_the_fit(affine_case, image_run,
+                                                                                          caplog):
     """Mass preservation reads absolute HU (HU + 1000 scales by 1 / J), so an EI CT calibrated 30 HU
-    brighter passes for less expansion. By default the step says so (the offset it would take, and a
-    warning naming --fit-hu-offset); with ``fit_hu_offset`` it fits the offset with u, recovers
-    about -30 HU and the strain of the unshifted pair."""
+    brighter passes for less expansion. By default (``fit_hu_offset``) the step fits the offset with
+    u, recovers about -30 HU and the strain of the unshifted pair, and on the calibrated pair finds
+    next to nothing; with ``fit_hu_offset=False`` it says so (the offset it would take, and a warning
+    naming --fit-hu-offset) and J is biased."""
     import logging
 
     geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
@@ -269,13 +271,14 @@ def test_an_hu_offset_between_the_scans_is_reported_and_with_fit_hu_offset_fitte
         return float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth) ** 2)))
 
     plain = image_run.summary["loads"]["fine_info"]
-    assert plain["ei_offset_HU"] is None and abs(plain["ei_offset_suggested_HU"]) < 3.0  # none to find
+    assert image_run.summary["options"]["fit_hu_offset"] is True
+    assert abs(plain["ei_offset_HU"]) < 3.0 and abs(plain["ei_offset_suggested_HU"]) < 3.0  # none to find
     with caplog.at_level(logging.WARNING, logger="LungFERegLib.fit.image_mismatch"):
-        ignored = _register(brighter, "image")
+        ignored = _register(brighter, "image", fit_hu_offset=False)
     info = ignored.summary["loads"]["fine_info"]
     assert info["ei_offset_HU"] is None and info["ei_offset_suggested_HU"] < -10.0
     assert "--fit-hu-offset" in caplog.text
-    fitted = _register(brighter, "image", fit_hu_offset=True)
+    fitted = _register(brighter, "image")
     info = fitted.summary["loads"]["fine_info"]
     assert info["ei_offset_HU"] == pytest.approx(-30.0, abs=3.0)
     assert fitted.summary["options"]["fit_hu_offset"] is True

@@ -131,11 +131,14 @@ class ImageOptions:
     margin; the crop changes no value the fit reads as long as no voxel moves further.
     fit_offset: fit the EI CT's global HU offset d with u (one more unknown in each Gauss-Newton
     step, its row and column of the frozen matrix eliminated by their Schur complement: one more
-    solve per level; reported as ``ei_offset_HU``). Off by default, as the field trusts calibrated
-    HU: on five calibrated phantoms it finds +0.8 to +1.7 HU and costs 0.0003-0.0025 of RMS(J); an
-    EI CT 30 HU brighter gives RMS(J) 0.118 without it and 0.044 with it (seed 0). Either way
+    solve per level; reported as ``ei_offset_HU``). Off by default here (the distance step's
+    signed distances have no calibration); ``pipeline.RegistrationOptions.fit_hu_offset`` turns it
+    on for the image step by default: on five calibrated phantoms it finds +0.8 to +1.7 HU and costs
+    0.0003-0.0025 of RMS(J), on three calibrated real-CT pairs it finds under 1 HU and changes
+    nothing measurable; an EI CT 30 HU brighter gives RMS(J) 0.118 without it and 0.044 with it
+    (seed 0), the real pair 40 HU off 0.044 and 0.017. Either way
     ``ei_offset_suggested_HU`` reports the offset the fit would take at the end
-    (``ImageMismatch.best_shift``), and a warning suggests the option beyond ``OFFSET_WARNING_HU``.
+    (``ImageMismatch.best_shift``), and without the fit a warning suggests it beyond ``OFFSET_WARNING_HU``.
     coarse_grid: control-point spacing, in mesh sizes, of the unknowns of every level but the last
     (see the module docstring); None: the nodal displacements at every level.
     hilum_translation: the hilum (fixed) nodes of each lung move by a translation fitted with u

@@ -249,4 +249,4 @@ def warn_about_calibration(offset_hu: float, fitted: bool) -> None:
     elif not fitted and abs(offset_hu) > OFFSET_WARNING_HU:
         log.warning("the EI CT reads %+.0f HU against the EE CT after the density change; mass preservation "
                     "reads absolute HU, so such an offset biases J. If the scans differ in scanner or protocol, "
-                    "run again with --fit-hu-offset", -offset_hu)
+                    "run again with the offset fitted (--fit-hu-offset, the default)", -offset_hu)
