@@ -179,11 +179,7 @@ class RegistrationOptions:
             raise InputError(f"surface mesh size must be a positive length (got {self.surface_mesh_size_mm} mm)")
         if self.field_spacing_mm is not None and not (np.isfinite(self.field_spacing_mm) and self.field_spacing_mm > 0):
             raise InputError(f"pressure-field spacing must be a positive length (got {self.field_spacing_mm} mm)")
-        iterations = self.hyperelastic_iterations
-        forward = HYPERELASTIC_FORWARD
-        if iterations is not None and not (float(iterations).is_integer() and iterations > forward):
-            raise InputError(f"--hyperelastic-iterations must be a whole number above {forward} (the "
-                             f"forward-only iterations it starts with), got {iterations}")
+        _check_hyperelastic_iterations(self.hyperelastic_iterations, self.fine)
         if self.hyperelastic_far_power is not None and not (np.isfinite(self.hyperelastic_far_power)
                                                             and 0 <= self.hyperelastic_far_power <= 8):
             raise InputError(f"--hyperelastic-far-power must be a number from 0 (off) to 8, got "
@@ -333,6 +329,24 @@ WORKING_SPACING_FRACTION = 0.25
 FILL_MARGIN_MM = 10.0
 #: stress fields that are also resampled onto the output grid (all eight stay on the meshes)
 GRID_STRESS = ("stress_mean", "von_mises")
+
+
+def _forward_iterations(fine: str) -> int:
+    """The forward-only iterations the hyperelastic part of fine step ``fine`` starts with (for
+    "auto", which may resolve to either hyperelastic step, the fewer)."""
+    after_distance = AFTER_DISTANCE["forward_iterations"]
+    return {"hyperelastic": HYPERELASTIC_FORWARD, "distance-hyperelastic": after_distance}.get(
+        fine, min(HYPERELASTIC_FORWARD, after_distance))
+
+
+def _check_hyperelastic_iterations(iterations: int | None, fine: str) -> None:
+    """InputError unless ``iterations`` (None: the default) leaves at least one two-way iteration
+    after the forward-only ones of fine step ``fine``."""
+    forward = _forward_iterations(fine)
+    if iterations is not None and not (float(iterations).is_integer() and iterations > forward):
+        step = f"the {fine} step" if fine in HYPERELASTIC_STEPS else "the hyperelastic steps"
+        raise InputError(f"--hyperelastic-iterations must be a whole number above {forward} (the forward-only "
+                         f"iterations {step} starts with), got {iterations}")
 
 
 def _fit_solver_method(requested: str, mesh: TetMesh, fine: str) -> str:
@@ -733,6 +747,7 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
     if options.hyperelastic_iterations is not None and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
+    _check_hyperelastic_iterations(options.hyperelastic_iterations, options.fine)  # auto resolved: its own count
     return options
 
 

@@ -519,11 +519,20 @@ def test_the_hyperelastic_step_reports_the_stress_of_the_model_it_fits(runs, cap
 
 def test_hyperelastic_iterations_are_checked_and_reach_the_step(cases):
     """--hyperelastic-iterations caps the Newton steps (recorded), must leave at least
-    one two-way step after the four forward ones, and is refused with another fine step."""
+    one two-way step after the forward ones (four in the hyperelastic step, one after the distance
+    step; auto, which may run either, is checked again once resolved), and is refused with another
+    fine step."""
     case = cases("lps")
     for bad in (4, 2.5, -1):
-        with pytest.raises(InputError, match="--hyperelastic-iterations must be a whole number above 4"):
+        with pytest.raises(InputError, match="must be a whole number above 4 .the forward-only iterations the "
+                                             "hyperelastic step starts with."):
             RegistrationOptions(fine="hyperelastic", hyperelastic_iterations=bad).validated()
+    with pytest.raises(InputError, match="above 1 .the forward-only iterations the distance-hyperelastic step"):
+        RegistrationOptions(fine="distance-hyperelastic", hyperelastic_iterations=1).validated()
+    assert RegistrationOptions(fine="distance-hyperelastic", hyperelastic_iterations=2).validated()
+    assert RegistrationOptions(hyperelastic_iterations=3).validated()  # auto: masks only runs distance-hyperelastic
+    with pytest.raises(InputError, match="above 4 .the forward-only iterations the hyperelastic step"):
+        pipeline._resolved_options(RegistrationOptions(hyperelastic_iterations=3), None, None, None, None, landmarks=True)
     with pytest.raises(InputError, match="but the fine step is 'springs'; drop it or use --fine hyperelastic"):
         pipeline.register(case.ee_mask, case.geometry, case.ei_mask, case.geometry,
                           RegistrationOptions(mesh_size_mm=3.0, fine="springs", hyperelastic_iterations=6))
