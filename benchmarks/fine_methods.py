@@ -107,13 +107,16 @@ def element_strain_of(mesh: TetMesh, u: np.ndarray) -> dict[str, np.ndarray]:
 
 def interior_fields(mesh: TetMesh, u: np.ndarray, case: phantom.Phantom
                     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]:
-    """Resample u and its element strain onto the phantom grid (as the pipeline does).
+    """Resample u and its element strain onto the phantom grid as the pipeline does by default
+    (``RegistrationOptions.strain_volumes``: since 2026-12-25 the nodal average interpolated).
 
     Returns (mask (k, j, i) = inside mesh & EE lung, grid strain, grid displacement (k, j, i, 3),
     element strain)."""
     strain = element_strain_of(mesh, u)
+    nodal = pipeline.RegistrationOptions().strain_volumes == "nodal"
     inside, points, cells = resample.mesh_to_grid(mesh, case.geometry, {"displacement": u},
-                                                  {name: strain[name] for name in (*TENSOR_COMPONENTS, "J")})
+                                                  {name: strain[name] for name in (*TENSOR_COMPONENTS, "J")},
+                                                  recover_cell_fields=nodal)
     return inside & case.ee_mask, cells, points["displacement"], strain
 
 

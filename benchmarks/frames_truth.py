@@ -88,8 +88,9 @@ def main() -> None:
             seconds = time.perf_counter() - t0
             mesh = result.ee_mesh
             for frame, phase in zip(result.frames, case.phases):
-                inside, grids, cells = resample.mesh_to_grid(mesh, case.geometry, {"u": frame.displacement},
-                                                             frame.element_strain)
+                inside, grids, cells = resample.mesh_to_grid(  # the frames' volumes as the pipeline writes them
+                    mesh, case.geometry, {"u": frame.displacement}, frame.element_strain,
+                    recover_cell_fields=result.summary["options"]["strain_volumes"] == "nodal")
                 row = measure(grids["u"], cells, case, phase, mesh, frame.displacement, result.boundary_nodes,
                               result.facets, inside)
                 rows.append({"seed": seed, "method": method, "volume_fraction": phase.volume_fraction,
