@@ -467,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                "ei_grid": list(g_ei.size), "ei_spacing": list(g_ei.spacing), "lung_voxels": int(mask.sum()),
                "truth_mean_J": float(strain_true["J"].mean()),
                "truth_max_u_mm": float(np.sqrt((u_true ** 2).sum(-1)).max())}
-        variants = ({"lungfereg": ()} | ({"lungfereg --fit-hu-offset": ("--fit-hu-offset",)} if breathing.hu_offset else {})
+        variants = ({"lungfereg": ()} | ({"lungfereg --no-fit-hu-offset": ("--no-fit-hu-offset",)} if breathing.hu_offset else {})
                     | {f"lungfereg {v}": tuple(shlex.split(v)) for v in args.fe_variant})
         for method, extra in variants.items():
             run, summary = run_lungfereg(paths, folder / ("fe" + "".join(extra)), logs, *extra)
