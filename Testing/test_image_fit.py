@@ -546,3 +546,59 @@ def test_the_image_step_starts_from_a_folded_fit_relaxed_around_the_fold(affine_
     rms = info["image_rms_HU"]
     assert rms[1] < rms[0], rms  # the first level moves
     assert _displacement_error(result, geometry, _deep_lung(result, ee_mask, geometry)) < 0.25
+
+
+def test_matched_widths_bring_both_scans_to_the_coarser_voxels_along_every_axis():
+    """``voxel_variances`` is the variance of a voxel's box along a direction (against points
+    drawn in an oblique, anisotropic voxel); ``matched_widths`` leaves a pair on one grid at sigma,
+    and between a 1 x 1 x 2 mm scan and 0.8 x 0.8 x 3 mm slices (the second turned by 90 degrees
+    about the slice axis, so its axes pair up the other way) smooths each only where it is the
+    finer: the first along its slices, the second in plane."""
+    from LungFERegLib.fit.image_mismatch import matched_widths, voxel_variances
+
+    oblique = ImageGeometry((10, 10, 10), (0.7, 1.3, 2.6), (0.0, 0.0, 0.0), rotation((0.3, 1.0, -0.5), 0.8))
+    rng = np.random.default_rng(0)
+    box = rng.uniform(-0.5, 0.5, (400_000, 3)) * np.asarray(oblique.spacing)
+    points = box @ oblique.direction_matrix.T  # LPS offsets inside one voxel
+    directions = np.array([[1.0, 0.0, 0.0], [0.0, 0.6, 0.8], [0.48, -0.6, 0.64]])
+    np.testing.assert_allclose(voxel_variances(oblique, directions), np.var(points @ directions.T, axis=0), rtol=0.01)
+
+    sigma = 0.5
+    np.testing.assert_allclose(matched_widths(sigma, oblique, oblique), [sigma] * 3, atol=1e-12)
+    ee = ImageGeometry((10, 10, 10), (1.0, 1.0, 2.0), (0.0, 0.0, 0.0), np.eye(3))
+    ei = ImageGeometry((10, 10, 10), (0.8, 0.8, 3.0), (0.0, 0.0, 0.0), np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]))
+    np.testing.assert_allclose(matched_widths(sigma, ee, ei), [sigma, sigma, np.sqrt(sigma**2 + (9 - 4) / 12)])
+    in_plane = np.sqrt(sigma**2 + (1 - 0.64) / 12)
+    np.testing.assert_allclose(matched_widths(sigma, ei, ee), [in_plane, in_plane, sigma])
+
+
+def test_an_ei_scan_of_thicker_slices_is_compared_at_its_own_resolution(affine_case, monkeypatch):
+    """The EI CT on slices three times as thick (each the mean of three, as a thick-slice scan
+    averages its slab) and its mask on that grid: the EE CT smoothed to those slices
+    (``match_resolution``, the default) gives a better J and displacement than the two compared at
+    their own resolutions (measured RMS(J) 0.024 against 0.030, 0.106 against 0.116 mm)."""
+    import dataclasses
+
+    geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct = affine_case
+    n = 3
+    kept = (geometry.size[2] // n) * n
+    thick_ct = ei_ct[:kept].reshape(kept // n, n, *ei_ct.shape[1:]).mean(axis=1)
+    thick_mask = ei_mask[:kept].reshape(kept // n, n, *ei_mask.shape[1:]).mean(axis=1) > 0.5
+    origin = geometry.index_to_lps(np.array([[0.0, 0.0, (n - 1) / 2]]))[0]
+    thick = ImageGeometry((geometry.size[0], geometry.size[1], kept // n),
+                          (geometry.spacing[0], geometry.spacing[1], n * geometry.spacing[2]), tuple(origin),
+                          geometry.direction)
+    truth = strain_measures(AFFINE - np.eye(3))["J"]
+    original = pipeline._fine_options
+    errors = {}
+    for match in (True, False):
+        monkeypatch.setattr(pipeline, "_fine_options",
+                            lambda options, m=match: dataclasses.replace(original(options), match_resolution=m))
+        result = pipeline.register(ee_mask, geometry, thick_mask, thick, RegistrationOptions(mesh_size_mm=2.0, fine="image"),
+                                   fixed_mask=fixed, fixed_geometry=geometry, ee_ct=ee_ct, ei_ct=thick_ct,
+                                   ei_ct_geometry=thick)
+        deep = _deep_lung(result, ee_mask, geometry)
+        errors[match] = (float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth) ** 2))),
+                         _displacement_error(result, geometry, deep))
+    assert errors[True][0] < 0.9 * errors[False][0], errors
+    assert errors[True][1] < errors[False][1], errors

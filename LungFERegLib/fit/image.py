@@ -161,6 +161,7 @@ class ImageOptions:
     coarse_grid: float | None = 3.0
     hilum_translation: bool = False
     mass_preserving: bool = True
+    match_resolution: bool = True
 
     def counts(self) -> tuple[int, ...]:
         """The iterations of each level; ValueError for a count per level that does not match or a
@@ -468,7 +469,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
         mismatch = ImageMismatch.at_level(sigma, ee_ct, ee_geometry, ei_ct, ei_geometry, tuple(kji.T), mesh=mesh,
                                           shape_gradients=gradients, voxels=voxels, tet_of_voxel=lung.tet_of_voxel,
                                           weights=lung.weights, shape_functions=shape_functions,
-                                          view=images.ei_geometry, mass_preserving=options.mass_preserving)
+                                          view=images.ei_geometry, mass_preserving=options.mass_preserving,
+                                          match_resolution=options.match_resolution)
 
         def report(rms_hu: float, sigma: float = sigma) -> None:
             image_rms.append(rms_hu)

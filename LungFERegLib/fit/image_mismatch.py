@@ -34,12 +34,32 @@ OFFSET_WARNING_HU = 10.0
 OFFSET_FIT_WARNING_HU = 50.0
 
 
-def smoothed(image: np.ndarray, geometry: ImageGeometry, sigma_mm: float) -> np.ndarray:
-    """Gaussian smoothing of an image (k, j, i) with a width in mm (anisotropic voxels respected)."""
-    if sigma_mm <= 0:
+def smoothed(image: np.ndarray, geometry: ImageGeometry, sigma_mm: float | np.ndarray) -> np.ndarray:
+    """Gaussian smoothing of an image (k, j, i) with a width in mm (anisotropic voxels respected):
+    one width, or one per index axis in (i, j, k) order."""
+    sigma = np.broadcast_to(np.asarray(sigma_mm, dtype=float), (3,))
+    if not np.any(sigma > 0):
         return np.asarray(image, dtype=float)
-    sigma_voxels = sigma_mm / np.asarray(geometry.spacing, dtype=float)[::-1]
+    sigma_voxels = (sigma / np.asarray(geometry.spacing, dtype=float))[::-1]
     return ndimage.gaussian_filter(np.asarray(image, dtype=float), sigma_voxels, mode="nearest")
+
+
+def voxel_variances(geometry: ImageGeometry, directions_lps: np.ndarray) -> np.ndarray:
+    """Variance (mm^2) along unit LPS directions (d, 3) of the box profile of one voxel of
+    ``geometry`` (a CT voxel averages its box): sum over its axes b of (d . e_b)^2 s_b^2 / 12."""
+    spacing = np.asarray(geometry.spacing, dtype=float)
+    return ((np.asarray(directions_lps) @ geometry.direction_matrix) ** 2) @ (spacing**2 / 12.0)
+
+
+def matched_widths(sigma_mm: float, geometry: ImageGeometry, other: ImageGeometry) -> np.ndarray:
+    """Gaussian widths (mm, per index axis (i, j, k) of ``geometry``) that smooth its image by
+    sigma_mm on top of the coarser of its own and ``other``'s voxels along each of its axes, so that
+    two CTs of different slice thickness or pixel size are compared at one resolution (a 2 mm EE
+    scan against 3 mm EI slices: sqrt(sigma^2 + (3^2 - 2^2) / 12) along the slices). 0 extra where
+    ``geometry``'s voxels are the coarser."""
+    own = np.asarray(geometry.spacing, dtype=float) ** 2 / 12.0
+    theirs = voxel_variances(other, geometry.direction_matrix.T)
+    return np.sqrt(sigma_mm**2 + np.maximum(theirs - own, 0.0))
 
 
 def index_gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,13 +213,17 @@ class ImageMismatch:
 
     @classmethod
     def at_level(cls, sigma_mm: float, ee_ct: np.ndarray, ee_geometry: ImageGeometry, ei_ct: np.ndarray,
-                 ei_geometry: ImageGeometry, voxel_index_kji: tuple, **fields) -> "ImageMismatch":
-        """Both CTs smoothed by sigma_mm; the reference read at the voxels (k, j, i) of ee_ct
-        themselves (no interpolation); the spread is the SD of the reference, the Huber threshold
-        twice that."""
+                 ei_geometry: ImageGeometry, voxel_index_kji: tuple, match_resolution: bool = True,
+                 **fields) -> "ImageMismatch":
+        """Both CTs smoothed by sigma_mm (with ``match_resolution``, the finer one along each axis
+        also to the coarser one's voxels: ``matched_widths``); the reference read at the voxels
+        (k, j, i) of ee_ct themselves (no interpolation); the spread is the SD of the reference, the
+        Huber threshold twice that."""
         k, j, i = voxel_index_kji
-        fixed_image = smoothed(ee_ct, ee_geometry, sigma_mm)
-        moving_image = smoothed(ei_ct, ei_geometry, sigma_mm)
+        ee_sigma = matched_widths(sigma_mm, ee_geometry, ei_geometry) if match_resolution else sigma_mm
+        ei_sigma = matched_widths(sigma_mm, ei_geometry, ee_geometry) if match_resolution else sigma_mm
+        fixed_image = smoothed(ee_ct, ee_geometry, ee_sigma)
+        moving_image = smoothed(ei_ct, ei_geometry, ei_sigma)
         reference = fixed_image[k, j, i] - AIR_HU
         spread = max(float(np.std(reference)), 1.0)
         return cls(moving=moving_image, moving_geometry=ei_geometry, moving_gradients=index_gradients(moving_image),
