@@ -20,7 +20,7 @@ lung bases past the last slice of the EI scan (the POPI bases sit 2 mm above the
 field of view), as in many clinical pairs.
 
 Each pair goes through ``lungfereg run`` (image step, default options) and through reg_f3d
-(``-ref EE -flo EI``, its defaults and the settings ``NIFTYREG_LUNG``), one subprocess each, in
+(``-ref EE -flo EI``, its defaults and any other of the named ``NIFTYREG_SETTINGS``), one subprocess each, in
 turn per pair so that all see the same machine state; peak memory is each command's own (GNU time;
 machine_info.timed_subprocess). Scored inside the EE lung against the truth: Pearson r and RMS error of each strain
 component and of J, displacement RMS, the surface error of the predicted EI lung (the EE lung
@@ -30,8 +30,8 @@ field of view and predicted points beyond it, and over the whole), inverted elem
 time and peak memory.
 
 Usage: ``.venv/bin/python benchmarks/real_ct.py [--maps diaphragm,rib-cage,regional,sliding]
-[--slice-mm 0.6] [--skip-niftyreg] [--niftyreg-settings default,lung] [--work DIR] [--reuse]
-[--report benchmarks/results/real_ct.md]``.
+[--slice-mm 0.6] [--skip-niftyreg] [--skip-lungfereg] [--niftyreg-settings default,lung,...] [--work DIR]
+[--append] [--report benchmarks/results/real_ct.md]``. A pair already in ``DIR/<map>/pair`` is reused.
 """
 
 from __future__ import annotations
@@ -69,7 +69,18 @@ COMPONENTS = (*TENSOR_COMPONENTS, "J")
 #: reg_f3d settings for lung CT: 5 levels for the large breathing motion, control points 5 mm
 #: apart, light bending energy, NMI (robust to the density change and to an HU offset).
 NIFTYREG_LUNG = ["-ln", "5", "-sx", "5", "-be", "0.0005"]
-NIFTYREG_SETTINGS = {"default": [], "lung": NIFTYREG_LUNG}
+#: Named reg_f3d settings (``--niftyreg-settings``; the report lists them in this order). Past
+#: ``default`` and ``lung``, a sweep tuned on ``diaphragm`` only and scored on the other maps
+#: (benchmarks/results/real_ct_niftyreg_sweep.md); NMI unless said otherwise, -le 0.01 its default.
+NIFTYREG_SETTINGS = {
+    "default": [],
+    "lung": NIFTYREG_LUNG,
+    "ln4-be0.005": ["-ln", "4", "-sx", "5", "-be", "0.005"],  # 4 levels, 10x the lung bending energy
+    "ln4-sx10": ["-ln", "4", "-sx", "10", "-be", "0.001"],  # a coarser 10 mm grid, the default bending energy
+    "ln4-lncc5": ["-ln", "4", "-sx", "5", "-be", "0.001", "--lncc", "-5"],  # LNCC (kernel sd 5 voxels) for NMI
+    "ln4-be0.01": ["-ln", "4", "-sx", "5", "-be", "0.01", "-le", "0.01"],  # 20x the lung bending energy
+    "ln5-be0.005": ["-ln", "5", "-sx", "5", "-be", "0.005"],  # the lung settings with 10x their bending energy
+}
 SLAB = 6  # EI slices per block when building an EI scan (about 1.6 M voxels)
 SOFT_TISSUE_HU = 40.0  # what fills lung the sliding lung leaves behind against its still wall
 
@@ -429,7 +440,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--maps", default=",".join(MAPS))
     parser.add_argument("--slice-mm", type=float, default=None, help="reslice the EE pair to this slice spacing first")
     parser.add_argument("--skip-niftyreg", action="store_true")
-    parser.add_argument("--niftyreg-settings", default="default,lung")
+    parser.add_argument("--skip-lungfereg", action="store_true", help="run only reg_f3d (e.g. a sweep of its settings)")
+    parser.add_argument("--niftyreg-settings", default="default,lung",
+                        help=f"comma-separated names of NIFTYREG_SETTINGS: {', '.join(NIFTYREG_SETTINGS)}")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--seed", type=int, default=0)
@@ -439,6 +452,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--append", action="store_true",
                         help="keep the rows of the report's .json for maps not run now (a long benchmark in parts)")
     args = parser.parse_args(argv)
+    unknown = set(args.niftyreg_settings.split(",")) - set(NIFTYREG_SETTINGS)
+    if unknown:
+        parser.error(f"unknown --niftyreg-settings {', '.join(sorted(unknown))}; known: {', '.join(NIFTYREG_SETTINGS)}")
     work = args.work or Path(tempfile.mkdtemp(prefix="real_ct_"))
     ct, g = read_image(POPI / "popi_phase00_ct.nii.gz")
     mask, _ = read_mask(POPI / "popi_phase00_lung_mask.nii.gz")
@@ -451,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
         bindir = find_niftyreg(venv) or build_niftyreg(venv)
     kept = json.loads(args.report.with_suffix(".json").read_text()) if args.append else []
     rows = [r for r in kept if r["map"] not in args.maps.split(",")]
-    earlier = {r["map"]: r for r in kept}  # with --skip-niftyreg --append a map keeps its reg_f3d rows (same pair)
+    earlier = {r["map"]: r for r in kept}  # with --append a map keeps the methods not run now (same pair)
     for name in args.maps.split(","):
         breathing = MAPS[name]
         n = list(MAPS).index(name)  # the seed of a map's noise does not depend on which maps run
@@ -467,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
                "ei_grid": list(g_ei.size), "ei_spacing": list(g_ei.spacing), "lung_voxels": int(mask.sum()),
                "truth_mean_J": float(strain_true["J"].mean()),
                "truth_max_u_mm": float(np.sqrt((u_true ** 2).sum(-1)).max())}
-        variants = ({"lungfereg": ()} | ({"lungfereg --fit-hu-offset": ("--fit-hu-offset",)} if breathing.hu_offset else {})
+        variants = {} if args.skip_lungfereg else ({"lungfereg": ()} | ({"lungfereg --fit-hu-offset": ("--fit-hu-offset",)} if breathing.hu_offset else {})
                     | {f"lungfereg {v}": tuple(shlex.split(v)) for v in args.fe_variant})
         for method, extra in variants.items():
             run, summary = run_lungfereg(paths, folder / ("fe" + "".join(extra)), logs, *extra)
@@ -488,22 +504,46 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name} reg_f3d {setting}: {run['time_s']:.0f} s, {run['peak_gb']:.2f} GB, r(zz) "
                   f"{row[f'reg_f3d {setting}']['strain']['zz']['r']:.3f}, u rms "
                   f"{row[f'reg_f3d {setting}']['displacement_rms_mm']:.3f}", flush=True)
-        if bindir is None and name in earlier:
-            row |= {m: dict(v, earlier_run=True) for m, v in earlier[name].items() if m.startswith("reg_f3d")}
+        row |= kept_methods(earlier.get(name, {}), row)
         rows.append(row)
         write_report(args, rows, bindir)
     return 0
 
 
+def is_method(key: str) -> bool:
+    """Whether a row's key holds a method's scores (``lungfereg ...`` or ``reg_f3d <setting>``)."""
+    return key.startswith(("lungfereg", "reg_f3d "))
+
+
+def kept_methods(earlier: dict, row: dict) -> dict:
+    """The methods of a map's earlier row (``--append``) that row did not run now, marked earlier_run."""
+    return {m: dict(v, earlier_run=True) for m, v in earlier.items() if is_method(m) and m not in row}
+
+
+def report_methods(rows: list[dict]) -> list[str]:
+    """The methods present in rows: ours in the order run, then reg_f3d in the order of NIFTYREG_SETTINGS
+    (a setting no longer named there last)."""
+    present = dict.fromkeys(m for r in rows for m in r if is_method(m))
+    ours = [m for m in present if m.startswith("lungfereg")]
+    named = [f"reg_f3d {n}" for n in NIFTYREG_SETTINGS]
+    return [*ours, *(m for m in named if m in present), *(m for m in present if m.startswith("reg_f3d ") and m not in named)]
+
+
+def settings_line(methods: list[str]) -> str:
+    """The reg_f3d settings in the report with their arguments, e.g. ``default` (none); `lung` `-ln 5 ...``."""
+    names = [m.removeprefix("reg_f3d ") for m in methods if m.startswith("reg_f3d ")]
+    return "; ".join(f"`{n}` " + (f"`{' '.join(NIFTYREG_SETTINGS[n])}`" if NIFTYREG_SETTINGS.get(n) else
+                                  "(its defaults)" if n in NIFTYREG_SETTINGS else "(no longer named)") for n in names)
+
+
 def write_report(args, rows: list[dict], bindir: Path | None) -> None:
-    ours = dict.fromkeys(m for r in rows for m in r if m.startswith("lungfereg"))  # in the order run
-    methods = [*ours, *(m for m in ("reg_f3d default", "reg_f3d lung") if any(m in r for r in rows))]
+    methods = report_methods(rows)
     lines = [f"# The image step on a real clinical CT (POPI) with known breathing maps{' at ' + str(args.slice_mm) + ' mm slices' if args.slice_mm else ''}",
              "", f"- date: {datetime.date.today()}", *machine_info.report_lines("real_ct.py")[1:],
              *[f"- command: `{c}`" for c in dict.fromkeys(r.get("benchmark_command", "") for r in rows) if c],
-             f"- NiftyReg: {bindir or 'not run now'}; lung settings `{' '.join(NIFTYREG_LUNG)}`; `-omp {args.threads}`"
-             + ("; reg_f3d rows marked * are kept from an earlier run on the same pair (`--append --skip-niftyreg`)"
-                if any(r.get(m, {}).get("earlier_run") for r in rows for m in r if m.startswith("reg_f3d")) else ""),
+             f"- NiftyReg: {bindir or 'not run now'}; `-omp {args.threads}`; settings: {settings_line(methods) or 'none'}"
+             + ("; rows marked * are kept from an earlier run on the same pair (`--append`)"
+                if any(r[m].get("earlier_run") for r in rows for m in r if is_method(m)) else ""),
              "- scored inside the EE lung against the truth; surface: Hausdorff % of the EE lung height; r '–': the "
              "map's true component is 0 everywhere (r undefined)",
              "", "| map | method | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | RMS(ε_zz) | RMS(J) | u RMS (mm) | HD real % | HD whole % | inverted | time (s) | peak (GB) |",
@@ -525,8 +565,9 @@ def write_report(args, rows: list[dict], bindir: Path | None) -> None:
                                     for r in rows]
     lines += ["", "Stage times of `lungfereg run` (s):", ""]
     for r in rows:
-        t = r["lungfereg"].get("timings_s") or {}
-        lines.append(f"- `{r['map']}`: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
+        t = r.get("lungfereg", {}).get("timings_s") or {}
+        if t:
+            lines.append(f"- `{r['map']}`: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
     args.report.parent.mkdir(parents=True, exist_ok=True)
     args.report.write_text("\n".join(lines) + "\n")
     args.report.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=str))
