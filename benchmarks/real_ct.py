@@ -466,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
         venv = REPO.parent / "niftyreg-venv"
         bindir = find_niftyreg(venv) or build_niftyreg(venv)
     kept = json.loads(args.report.with_suffix(".json").read_text()) if args.append else []
-    rows = [r for r in kept if r["map"] not in args.maps.split(",")]
+    rows = list(kept)  # a map's kept row stays in the report until its new row replaces it
     earlier = {r["map"]: r for r in kept}  # with --append a map keeps the methods not run now (same pair)
     for name in args.maps.split(","):
         breathing = MAPS[name]
@@ -505,9 +505,15 @@ def main(argv: list[str] | None = None) -> int:
                   f"{row[f'reg_f3d {setting}']['strain']['zz']['r']:.3f}, u rms "
                   f"{row[f'reg_f3d {setting}']['displacement_rms_mm']:.3f}", flush=True)
         row |= kept_methods(earlier.get(name, {}), row)
-        rows.append(row)
+        rows = with_row(rows, row)
         write_report(args, rows, bindir)
     return 0
+
+
+def with_row(rows: list[dict], row: dict) -> list[dict]:
+    """rows with row in place of the row of its map, or added at the end when its map has none."""
+    at = next((i for i, r in enumerate(rows) if r["map"] == row["map"]), len(rows))
+    return [*rows[:at], row, *rows[at + 1:]]
 
 
 def is_method(key: str) -> bool:
