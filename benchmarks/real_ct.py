@@ -349,6 +349,14 @@ def surface_error(u: np.ndarray, ee: ImageGeometry, ee_points: np.ndarray, ei_po
     and over the real surface (EI surface points within 1.5 slices of its grid's border and
     predicted points beyond it left out)."""
     moved = ee_points + np.stack([_sample(u[..., a], ee, ee_points, None) for a in range(3)], -1)
+    return moved_surface_error(moved, ei_points, ei_triangles, ei, height_mm)
+
+
+def moved_surface_error(moved: np.ndarray, ei_points: np.ndarray, ei_triangles: np.ndarray, ei: ImageGeometry,
+                        height_mm: float) -> dict:
+    """``surface_error`` of the EE surface points already moved, (p, 3) LPS mm: given the true map's
+    own displacement, the floor of the surface columns (the EI mask is the EE mask pushed through
+    the map and drawn on the EI grid, so even the truth does not land on its surface exactly)."""
 
     def inside(points, margin):
         ijk = ei.lps_to_index(points)
@@ -476,13 +484,16 @@ def main(argv: list[str] | None = None) -> int:
         ei_mask, g_ei = read_mask(paths["ei_mask"])
         u_true, strain_true = truth_at(g.index_to_lps(np.argwhere(mask)[:, ::-1].astype(float)), breathing, box)
         truth = Truth(mask, u_true, strain_true, lung_surfaces(mask, g, ei_mask, g_ei), g_ei, box.height)
+        ee_points = truth.surfaces[0]
+        truth_surface = moved_surface_error(ee_points + breathing.displacement(ee_points, box), *truth.surfaces[1:],
+                                            g_ei, box.height)
         logs = folder / "logs"
         logs.mkdir(exist_ok=True)
         row = {"map": name, "benchmark_command": machine_info.report_lines("real_ct.py")[0].split("`")[1],
                "description": breathing.description, "grid": list(g.size), "spacing": list(g.spacing),
                "ei_grid": list(g_ei.size), "ei_spacing": list(g_ei.spacing), "lung_voxels": int(mask.sum()),
                "truth_mean_J": float(strain_true["J"].mean()),
-               "truth_max_u_mm": float(np.sqrt((u_true ** 2).sum(-1)).max())}
+               "truth_max_u_mm": float(np.sqrt((u_true ** 2).sum(-1)).max()), "truth_surface": truth_surface}
         variants = {} if args.skip_lungfereg else ({"lungfereg": ()} | ({"lungfereg --no-fit-hu-offset": ("--no-fit-hu-offset",)} if breathing.hu_offset else {})
                     | {f"lungfereg {v}": tuple(shlex.split(v)) for v in args.fe_variant})
         for method, extra in variants.items():
@@ -568,6 +579,9 @@ def write_report(args, rows: list[dict], bindir: Path | None) -> None:
     lines += ["", "Pairs:", ""] + [f"- `{r['map']}`: {r['description']}; grid {r['grid']} at "
                                     f"{[round(v, 3) for v in r['spacing']]} mm, {r['lung_voxels']} lung voxels, "
                                     f"true mean J {r['truth_mean_J']:.3f}, max |u| {r['truth_max_u_mm']:.1f} mm"
+                                    + (f"; the true map itself scores HD {r['truth_surface']['hausdorff_percent_real']:.2f} % "
+                                       f"real, {r['truth_surface']['hausdorff_percent_whole']:.2f} % whole (the floor of "
+                                       "those columns)" if "truth_surface" in r else "")
                                     for r in rows]
     lines += ["", "Stage times of `lungfereg run` (s):", ""]
     for r in rows:
