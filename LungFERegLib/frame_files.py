@@ -53,13 +53,8 @@ def gridded_frames(mesh: TetMesh, frames: list[Frame], geometry: ImageGeometry, 
         grid_u = resample.interpolate_inside(mesh, frame.displacement, shape, flat, tet, weights, np.float32)
         grid_u = resample.fill_outside_nearest(grid_u, inside, geometry, box_margin=margin)
         values = {c: frame.element_strain[c] for c in fields}
-        values = convert(values) if convert else values
-        if strain_volumes == "nodal":
-            cells = resample.GriddedNodeFields(shape, flat, tet, weights, mesh.tets,
-                                               {c: resample.nodal_average(mesh, v) for c, v in values.items()},
-                                               np.float32)
-        else:
-            cells = resample.GriddedCellFields(shape, flat, tet, values, np.float32)
+        cells = resample.gridded_cell_fields(mesh, shape, flat, tet, weights, convert(values) if convert else values,
+                                             np.float32, recover=strain_volumes == "nodal")
         yield frame, inside, grid_u, cells
         del grid_u, cells
 

@@ -193,10 +193,11 @@ class GriddedCellFields(Mapping):
 
     def inside_values(self, name: str) -> np.ndarray:
         """(v,) or (v, c) values of field ``name`` at the inside voxels (flat order)."""
-        return self._values_at(name, np.arange(len(self.flat)))
+        return self._values_at(name, slice(None))
 
-    def _values_at(self, name: str, rows: np.ndarray) -> np.ndarray:
-        """Field ``name`` at the inside voxels ``rows`` (indices into ``flat``): their tets' values."""
+    def _values_at(self, name: str, rows: np.ndarray | slice) -> np.ndarray:
+        """Field ``name`` at the inside voxels ``rows`` (indices into ``flat``, or a slice of it):
+        their tets' values."""
         return self._fields[name][self.tet_of_voxel[rows]].astype(self.dtype, copy=False)
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -231,37 +232,51 @@ class GriddedCellFields(Mapping):
 class GriddedNodeFields(GriddedCellFields):
     """Per-node fields on a grid, kept compact like ``GriddedCellFields`` (same interface): each
     inside voxel keeps its containing tet and barycentric weights, and a lookup interpolates the
-    field's node values linearly there. ``recovered_cell_fields`` makes one from per-tet fields."""
+    field's node values linearly there. ``gridded_cell_fields(..., recover=True)`` makes one from
+    per-tet fields."""
 
     def __init__(self, shape: tuple[int, int, int], flat: np.ndarray, tet_of_voxel: np.ndarray, weights: np.ndarray,
                  tets: np.ndarray, fields: dict[str, np.ndarray], dtype: type = np.float64) -> None:
         super().__init__(shape, flat, tet_of_voxel, fields, dtype)
         self.weights, self.tets = np.asarray(weights, dtype=np.float32), np.asarray(tets)
 
-    def _values_at(self, name: str, rows: np.ndarray) -> np.ndarray:
-        values = self._fields[name]
-        out = np.empty((len(rows),) + values.shape[1:], dtype=self.dtype)
-        for start in range(0, len(rows), INTERPOLATION_CHUNK):  # bounds the (v, 4, c) gather
-            part = rows[start:start + INTERPOLATION_CHUNK]
-            out[start:start + len(part)] = np.einsum("va,va...->v...", self.weights[part].astype(float),
-                                                     values[self.tets[self.tet_of_voxel[part]]])
+    def _values_at(self, name: str, rows: np.ndarray | slice) -> np.ndarray:
+        values, tets, weights = self._fields[name], self.tet_of_voxel[rows], self.weights[rows]
+        out = np.empty((len(tets),) + values.shape[1:], dtype=self.dtype)
+        for start in range(0, len(tets), INTERPOLATION_CHUNK):  # bounds the (v, 4, c) gather
+            part = slice(start, start + INTERPOLATION_CHUNK)
+            out[part] = np.einsum("va,va...->v...", weights[part].astype(float), values[self.tets[tets[part]]])
         return out
 
 
-def nodal_average(mesh: TetMesh, cell_values: np.ndarray) -> np.ndarray:
+def nodal_average(mesh: TetMesh, cell_values: np.ndarray, volumes: np.ndarray | None = None) -> np.ndarray:
     """Node values (n,) or (n, c) of per-tet values (m,) or (m, c): at each node, the average over
     the tets that share it, weighted by their volumes (the lumped L2 projection of the piecewise
     constant field onto linear ones). Exact for a constant field; for the element strain of a
     smooth displacement it is a recovered strain, of second order inside a regular mesh where the
-    element values are of first order. Inverted tets count by their |volume|."""
+    element values are of first order. Inverted tets count by their |volume|. volumes: the tets'
+    |volumes| (m,) mm^3 when already at hand (several fields of one mesh)."""
     values = np.asarray(cell_values, dtype=float)
-    volume = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
+    volume = np.abs(tet_signed_volumes(mesh.points, mesh.tets)) if volumes is None else volumes
     nodes = mesh.tets.ravel()
     total = np.bincount(nodes, weights=np.repeat(volume, 4), minlength=mesh.n_nodes)
     columns = values.reshape(len(values), -1)
     averaged = np.column_stack([np.bincount(nodes, weights=np.repeat(volume * column, 4), minlength=mesh.n_nodes)
                                 for column in columns.T]) / np.where(total > 0, total, 1.0)[:, None]
     return averaged.reshape((mesh.n_nodes,) + values.shape[1:])
+
+
+def gridded_cell_fields(mesh: TetMesh, shape: tuple[int, int, int], flat: np.ndarray, tet: np.ndarray,
+                        weights: np.ndarray, fields: dict[str, np.ndarray], dtype: type = np.float64,
+                        recover: bool = False) -> GriddedCellFields:
+    """Per-tet ``fields`` (name -> (m,) or (m, c)) on a grid of ``shape`` at the inside voxels of
+    ``locate_inside`` (flat index, containing tet, weights): each voxel its tet's value, or with
+    ``recover`` the fields' ``nodal_average`` interpolated linearly (``GriddedNodeFields``)."""
+    if not recover:
+        return GriddedCellFields(shape, flat, tet, fields, dtype)
+    volumes = np.abs(tet_signed_volumes(mesh.points, mesh.tets))
+    return GriddedNodeFields(shape, flat, tet, weights, mesh.tets,
+                             {name: nodal_average(mesh, values, volumes) for name, values in fields.items()}, dtype)
 
 
 def interpolate_inside(mesh: TetMesh, values: np.ndarray, shape: tuple[int, int, int], flat: np.ndarray,
@@ -319,12 +334,7 @@ def mesh_to_grid(
     inside.reshape(-1)[flat] = True
     gridded_points = {name: interpolate_inside(mesh, values, shape, flat, tid, weights, point_dtype)
                       for name, values in point_fields.items()}
-    if recover_cell_fields:
-        gridded_cells = GriddedNodeFields(shape, flat, tid, weights, mesh.tets,
-                                          {name: nodal_average(mesh, values) for name, values in cell_fields.items()},
-                                          cell_dtype)
-    else:
-        gridded_cells = GriddedCellFields(shape, flat, tid, cell_fields, cell_dtype)
+    gridded_cells = gridded_cell_fields(mesh, shape, flat, tid, weights, cell_fields, cell_dtype, recover_cell_fields)
     report(1.0, f"resampling: {int(inside.sum())} voxels inside the mesh")
     return inside, gridded_points, gridded_cells
 
