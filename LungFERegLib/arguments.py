@@ -48,7 +48,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     from .pipeline import FINE_METHODS, HILUM_MODES, MATERIALS, STRAIN_VOLUMES
 
     p.add_argument("--mesh-size", type=float, default=None, metavar="MM",
-                   help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets)")
+                   help="target tetrahedron edge length in mm (default: chosen from the lung volume, ~60k tets; ~110k for the image step)")
     p.add_argument("--mesher", choices=MESHERS, default="stuffing",
                    help="stuffing (default): isosurface stuffing on a uniform lattice of --mesh-size; gmsh: a "
                         "graded mesh, --surface-mesh-size at the boundary growing to --mesh-size inside, which "

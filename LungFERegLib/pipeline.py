@@ -95,6 +95,16 @@ AUTO_HILUM = {"image": "translate", "distance-hyperelastic": "deform"}
 #: 4.41 %, COPD 1 3.49 -> 3.13 %, the TRE within 0.01 mm); on the phantoms it changes nothing (no EI
 #: point lies far from the fitted surface)
 HYPERELASTIC_FAR_POWER = 4.0
+#: the tets the mesher aims at when no mesh size is given (``meshing.default_mesh_size``). The
+#: surface-driven steps cost what their mesh costs; the image step costs what its sampled voxels
+#: cost (``ImageOptions.max_voxels``), so it takes a finer mesh, which follows the strain near the
+#: lung wall that the coarser one smooths over. On the four real-CT pairs (benchmarks/real_ct.py,
+#: 2026-12-25) 110 k tets against 60 k: r(e_zz) 0.976 / 0.911 / 0.958 / 0.966 against 0.967 /
+#: 0.914 / 0.940 / 0.960, displacement RMS 0.15-0.23 mm against 0.18-0.30, the same run time; the
+#: diaphragm pair's weak components get a little noisier (r(e_xx) 0.87 against 0.90), and 160 k tets
+#: add nothing there (r(e_zz) 0.976, r(e_xx) 0.84) at 1.6 times the time.
+MESH_TARGET_TETS = 60_000
+IMAGE_MESH_TARGET_TETS = 110_000
 #: "linear": the fit's linear-elastic solution and its stress (the paper's). "neo-hookean": the
 #: compressible neo-Hookean Cauchy stress, for large strains; after a surface-driven fine step the
 #: interior is first re-solved with that model from the fitted boundary displacement (Newton from
@@ -463,7 +473,7 @@ def _working_masks(ee_mask, ee_geometry: ImageGeometry, ei_mask, ei_geometry: Im
     Returns (ee_mask, ee_geometry, ei_mask, ei_geometry), masks boolean (k, j, i)."""
     ee_mask = masks.checked_mask(ee_mask, ee_geometry, "EE mask")
     ei_mask = masks.checked_mask(ei_mask, ei_geometry, "EI mask")
-    size = options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry)
+    size = mesh_size(ee_mask, ee_geometry, options)
     size = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm)[0] or size
     out = []
     for name, mask, geometry in (("EE", ee_mask, ee_geometry), ("EI", ei_mask, ei_geometry)):
@@ -811,10 +821,18 @@ class _Meshed:
     quality: meshing.MeshQuality
 
 
+def mesh_size(ee_mask: np.ndarray, ee_geometry: ImageGeometry, options: RegistrationOptions) -> float:
+    """The mesh size (mm) of the run: ``options.mesh_size_mm``, or for about ``MESH_TARGET_TETS``
+    tets of the EE mask (k, j, i) on its grid, ``IMAGE_MESH_TARGET_TETS`` for the image step
+    (``options.fine`` resolved)."""
+    target = IMAGE_MESH_TARGET_TETS if options.fine == "image" else MESH_TARGET_TETS
+    return options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry, target)
+
+
 def _mesh_ee_lung(lungs: _Lungs, options: RegistrationOptions, progress) -> _Meshed:
     """Meshing stage: the mesh size (given or from the lung), a pressure-field spacing checked
     before any meshing, and the tets of the cleaned EE lung."""
-    size = options.mesh_size_mm or meshing.default_mesh_size(lungs.ee_mask, lungs.ee_geometry)
+    size = mesh_size(lungs.ee_mask, lungs.ee_geometry, options)
     if options.fine == "pressure-field":
         field_spacing(options.field_spacing_mm, size, lungs.height_mm)  # refuse a spacing finer than the mesh
     surface_size, smoothing = meshing.mesher_sizes(options.mesher, size, options.surface_mesh_size_mm,

@@ -714,6 +714,21 @@ def test_the_nodal_strain_volumes_are_the_default_and_closer_to_the_truth_than_t
         RegistrationOptions(strain_volumes="smooth").validated()
 
 
+def test_the_image_step_meshes_finer_by_default_and_a_given_size_wins(cases):
+    """Without --mesh-size the image step aims at IMAGE_MESH_TARGET_TETS, the others at
+    MESH_TARGET_TETS (the lattice spacing scales as the cube root of the volume per tet); a given
+    size is used as it is."""
+    case = cases("lps")
+    size = {fine: pipeline.mesh_size(case.ee_mask, case.geometry, RegistrationOptions(fine=fine))
+            for fine in ("image", "distance-hyperelastic", "pressure-field")}
+    ratio = (pipeline.MESH_TARGET_TETS / pipeline.IMAGE_MESH_TARGET_TETS) ** (1 / 3)
+    assert size["image"] == pytest.approx(ratio * size["distance-hyperelastic"], rel=1e-9)
+    assert size["pressure-field"] == size["distance-hyperelastic"]
+    assert size["distance-hyperelastic"] == pytest.approx(
+        meshing.default_mesh_size(case.ee_mask, case.geometry, pipeline.MESH_TARGET_TETS))
+    assert pipeline.mesh_size(case.ee_mask, case.geometry, RegistrationOptions(fine="image", mesh_size_mm=4.0)) == 4.0
+
+
 def test_a_bad_thread_variable_is_refused_before_any_work(cases, monkeypatch):
     case = cases("lps")
     monkeypatch.setenv("LUNGFEREG_THREADS", "many")
