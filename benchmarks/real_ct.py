@@ -26,12 +26,15 @@ machine_info.timed_subprocess). Scored inside the EE lung against the truth: Pea
 component and of J, displacement RMS, the surface error of the predicted EI lung (the EE lung
 surface moved by each method's displacement, against the EI mask's surface: Hausdorff in % of the
 EE lung height, over the real surface, leaving out the part of the EI surface on the border of its
-field of view and predicted points beyond it, and over the whole), inverted elements (FE), run
-time and peak memory.
+field of view and predicted points beyond it, and over the whole; and against the true EI surface,
+the EE surface moved by the true map, whose floor is 0 where the EI mask's is not: ``regional``'s
+EI mask on 3 mm slices loses detail the true map keeps), inverted elements (FE), run time and peak
+memory.
 
 Usage: ``.venv/bin/python benchmarks/real_ct.py [--maps diaphragm,rib-cage,regional,sliding]
 [--slice-mm 0.6] [--skip-niftyreg] [--skip-lungfereg] [--niftyreg-settings default,lung,...] [--work DIR]
-[--append] [--report benchmarks/results/real_ct.md]``. A pair already in ``DIR/<map>/pair`` is reused.
+[--append] [--rescore-niftyreg] [--report benchmarks/results/real_ct.md]``. A pair already in ``DIR/<map>/pair``
+is reused, and with ``--rescore-niftyreg`` the reg_f3d grids kept there.
 """
 
 from __future__ import annotations
@@ -335,21 +338,40 @@ def versus_truth(strain: dict, truth: dict, keep: np.ndarray) -> dict:
 
 
 def lung_surfaces(ee_mask: np.ndarray, ee: ImageGeometry, ei_mask: np.ndarray, ei: ImageGeometry) -> tuple:
-    """The EE mask's surface points (LPS mm) and the EI mask's points and triangles that every
-    method's surface error is measured with (``surfaces.mask_surface``, twice the EE voxel)."""
+    """The EE mask's surface points and triangles (LPS mm) and the EI mask's that every method's
+    surface error is measured with (``surfaces.mask_surface``, twice the EE voxel)."""
     size = min(ee.spacing) * 2
-    ee_points, _ = surfaces.mask_surface(ee_mask, ee, size_mm=size)
-    return (ee_points, *surfaces.mask_surface(ei_mask, ei, size_mm=size))
+    return (*surfaces.mask_surface(ee_mask, ee, size_mm=size), *surfaces.mask_surface(ei_mask, ei, size_mm=size))
 
 
-def surface_error(u: np.ndarray, ee: ImageGeometry, ee_points: np.ndarray, ei_points: np.ndarray,
-                  ei_triangles: np.ndarray, ei: ImageGeometry, height_mm: float) -> dict:
+def _inside(points: np.ndarray, grid: ImageGeometry, margin: float) -> np.ndarray:
+    """(p,) whether points (p, 3) LPS mm lie at least ``margin`` voxels inside the grid."""
+    ijk = grid.lps_to_index(points)
+    return np.all((ijk >= margin) & (ijk <= np.asarray(grid.size) - 1 - margin), axis=1)
+
+
+def surface_error(u: np.ndarray, ee: ImageGeometry, truth: "Truth") -> dict:
     """Hausdorff (% of the EE lung height) of the EE lung surface (``lung_surfaces``) moved by ``u``
-    (k, j, i, 3) on the EE grid against the EI mask's surface (on the grid ``ei``): over the whole,
-    and over the real surface (EI surface points within 1.5 slices of its grid's border and
-    predicted points beyond it left out)."""
+    (k, j, i, 3) on the EE grid: against the EI mask's surface over the whole and over the real
+    surface (``moved_surface_error``), and against the true EI surface (``true_surface_error``)."""
+    ee_points, ee_triangles, ei_points, ei_triangles = truth.surfaces
     moved = ee_points + np.stack([_sample(u[..., a], ee, ee_points, None) for a in range(3)], -1)
-    return moved_surface_error(moved, ei_points, ei_triangles, ei, height_mm)
+    return (moved_surface_error(moved, ei_points, ei_triangles, truth.ei_geometry, truth.height_mm)
+            | true_surface_error(moved, truth.true_surface, ee_triangles, truth.ei_geometry, truth.height_mm))
+
+
+def true_surface_error(moved: np.ndarray, true_moved: np.ndarray, triangles: np.ndarray, ei: ImageGeometry,
+                       height_mm: float) -> dict:
+    """Hausdorff (% of the EE lung height) of the EE surface points moved by a method, (p, 3) LPS
+    mm, against the same points moved by the true map, both as surfaces with the EE triangles:
+    point-to-surface both ways, over the points the truth keeps within 1.5 slices of the EI
+    grid's border. The EI mask, drawn on its own grid, loses a slice's worth of detail; this
+    does not, so its floor is 0."""
+    kept = _inside(true_moved, ei, 1.5)
+    a = distance.point_to_surface_distance(moved[kept], true_moved, triangles)
+    b = distance.point_to_surface_distance(true_moved[kept], moved, triangles)
+    return {"hausdorff_percent_true": 100.0 * max(a.max(), b.max()) / height_mm,
+            "mean_mm_true": float(np.concatenate([a, b]).mean())}
 
 
 def moved_surface_error(moved: np.ndarray, ei_points: np.ndarray, ei_triangles: np.ndarray, ei: ImageGeometry,
@@ -358,12 +380,8 @@ def moved_surface_error(moved: np.ndarray, ei_points: np.ndarray, ei_triangles: 
     own displacement, the floor of the surface columns (the EI mask is the EE mask pushed through
     the map and drawn on the EI grid, so even the truth does not land on its surface exactly)."""
 
-    def inside(points, margin):
-        ijk = ei.lps_to_index(points)
-        return np.all((ijk >= margin) & (ijk <= np.asarray(ei.size) - 1 - margin), axis=1)
-
     whole = distance.surface_errors(moved, ei_points, ei_triangles, characteristic_length_mm=height_mm)
-    real_ei, real_moved = inside(ei_points, 1.5), inside(moved, 1.5)
+    real_ei, real_moved = _inside(ei_points, ei, 1.5), _inside(moved, ei, 1.5)
     a = distance.directed_distances(moved[real_moved], ei_points[real_ei])
     b = distance.directed_distances(ei_points[real_ei], moved[real_moved])
     return {"hausdorff_percent_whole": whole["hausdorff_percent"],
@@ -396,7 +414,8 @@ class Truth:
     mask: np.ndarray  # (k, j, i) EE lung
     u: np.ndarray  # (n, 3) LPS mm
     strain: dict  # name -> (n,)
-    surfaces: tuple  # ``lung_surfaces``: EE points, EI points and triangles
+    surfaces: tuple  # ``lung_surfaces``: EE points and triangles, EI points and triangles
+    true_surface: np.ndarray  # (p, 3) the EE surface points moved by the true map, LPS mm
     ei_geometry: ImageGeometry
     height_mm: float
 
@@ -413,7 +432,7 @@ def score(u_grid: np.ndarray, geometry: ImageGeometry, truth: Truth, covered: np
             "rms_J": float(np.sqrt(np.mean((strain["J"][keep] - truth.strain["J"][keep]) ** 2))),
             "displacement_rms_mm": float(np.sqrt(np.mean(np.sum((u[keep] - truth.u[keep]) ** 2, -1)))),
             "scored_fraction": float(keep.mean()),
-            "surface": surface_error(u_grid, geometry, *truth.surfaces, truth.ei_geometry, truth.height_mm)}
+            "surface": surface_error(u_grid, geometry, truth)}
 
 
 def run_lungfereg(paths: dict, out: Path, logs: Path, *extra: str) -> tuple[dict, dict]:
@@ -433,14 +452,31 @@ def fe_fields(out: Path, mask: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray
     return u, strain, read_mask(out / "lung_mask.nii.gz")[0][mask]
 
 
-def run_niftyreg(bindir: Path, paths: dict, settings: list[str], work: Path, logs: Path, threads: int) -> tuple[dict, np.ndarray]:
-    cpp, disp = work / "cpp.nii.gz", work / "disp.nii.gz"
-    command = [bindir / "reg_f3d", "-ref", paths["ee_ct"], "-flo", paths["ei_ct"], "-cpp", cpp,
-               "-res", work / "res.nii.gz", "-omp", str(threads), *settings]
-    wall, peak = machine_info.timed_subprocess(command, logs / f"reg_f3d_{'_'.join(settings) or 'default'}.log")
-    wall_disp, _ = machine_info.timed_subprocess([bindir / "reg_transform", "-ref", paths["ee_ct"], "-disp", cpp, disp], logs / "reg_transform.log")
+def run_niftyreg(bindir: Path, paths: dict, setting: str, work: Path, logs: Path, threads: int,
+                 rescore: bool = False) -> tuple[dict, np.ndarray] | None:
+    """reg_f3d with the named ``NIFTYREG_SETTINGS`` on one pair; its control-point grid is kept per
+    setting (``cpp_<setting>.nii.gz``, a few MB, with the run's time and peak in ``cpp_<setting>.json``).
+    rescore: take the kept grid instead of running reg_f3d (a new score without a rerun, its time
+    the kept run's); None when there is none. Returns ({time_s, peak_gb, command}, u (k, j, i, 3)
+    LPS mm on the EE grid)."""
+    settings = NIFTYREG_SETTINGS[setting]
+    cpp, record, disp = work / f"cpp_{setting}.nii.gz", work / f"cpp_{setting}.json", work / "disp.nii.gz"
+    if rescore:
+        if not (cpp.exists() and record.exists()):
+            return None
+        run = json.loads(record.read_text()) | {"rescored": True}
+    else:
+        command = [bindir / "reg_f3d", "-ref", paths["ee_ct"], "-flo", paths["ei_ct"], "-cpp", cpp,
+                   "-res", work / "res.nii.gz", "-omp", str(threads), *settings]
+        wall, peak = machine_info.timed_subprocess(command, logs / f"reg_f3d_{'_'.join(settings) or 'default'}.log")
+        run = {"time_s": wall, "peak_gb": peak, "command": shlex.join(map(str, command))}
+    wall_disp, _ = machine_info.timed_subprocess([bindir / "reg_transform", "-ref", paths["ee_ct"], "-disp", cpp, disp],
+                                                 logs / "reg_transform.log")
+    if not rescore:
+        run["time_s"] += wall_disp
+        record.write_text(json.dumps(run))
     u, _ = read_displacement_field(disp)
-    return {"time_s": wall + wall_disp, "peak_gb": peak, "command": shlex.join(map(str, command))}, u
+    return run, u
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -457,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "real_ct.md")
     parser.add_argument("--fe-variant", action="append", default=[], metavar="ARGS",
                         help="also run `lungfereg run ARGS` (e.g. '--hilum translate'; repeatable)")
+    parser.add_argument("--rescore-niftyreg", action="store_true",
+                        help="score the reg_f3d control grids an earlier run kept in --work instead of running reg_f3d")
     parser.add_argument("--append", action="store_true",
                         help="keep the rows of the report's .json for maps not run now (a long benchmark in parts)")
     args = parser.parse_args(argv)
@@ -483,10 +521,10 @@ def main(argv: list[str] | None = None) -> int:
         paths = write_pair(folder / "pair", ct, mask, g, breathing, box, args.seed + n)
         ei_mask, g_ei = read_mask(paths["ei_mask"])
         u_true, strain_true = truth_at(g.index_to_lps(np.argwhere(mask)[:, ::-1].astype(float)), breathing, box)
-        truth = Truth(mask, u_true, strain_true, lung_surfaces(mask, g, ei_mask, g_ei), g_ei, box.height)
-        ee_points = truth.surfaces[0]
-        truth_surface = moved_surface_error(ee_points + breathing.displacement(ee_points, box), *truth.surfaces[1:],
-                                            g_ei, box.height)
+        surfaces_ = lung_surfaces(mask, g, ei_mask, g_ei)
+        true_surface = surfaces_[0] + breathing.displacement(surfaces_[0], box)
+        truth = Truth(mask, u_true, strain_true, surfaces_, true_surface, g_ei, box.height)
+        truth_surface = moved_surface_error(true_surface, *surfaces_[2:], g_ei, box.height)
         logs = folder / "logs"
         logs.mkdir(exist_ok=True)
         row = {"map": name, "benchmark_command": machine_info.report_lines("real_ct.py")[0].split("`")[1],
@@ -510,7 +548,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"r(zz) {row[method]['strain']['zz']['r']:.3f}, u rms {row[method]['displacement_rms_mm']:.3f}", flush=True)
             del u, strain
         for setting in args.niftyreg_settings.split(",") if bindir else ():
-            run, u = run_niftyreg(bindir, paths, NIFTYREG_SETTINGS[setting], folder, logs, args.threads)
+            ran = run_niftyreg(bindir, paths, setting, folder, logs, args.threads, args.rescore_niftyreg)
+            if ran is None:
+                print(f"  {name} reg_f3d {setting}: no kept control grid in {folder} to rescore", flush=True)
+                continue
+            run, u = ran
             row[f"reg_f3d {setting}"] = {**run, **score(u, g, truth)}
             print(f"  {name} reg_f3d {setting}: {run['time_s']:.0f} s, {run['peak_gb']:.2f} GB, r(zz) "
                   f"{row[f'reg_f3d {setting}']['strain']['zz']['r']:.3f}, u rms "
@@ -553,6 +595,11 @@ def settings_line(methods: list[str]) -> str:
                                   "(its defaults)" if n in NIFTYREG_SETTINGS else "(no longer named)") for n in names)
 
 
+def _percent(value: float | None) -> str:
+    """A table cell: value with two decimals, or '–' for a score a kept row has not got."""
+    return "–" if value is None else f"{value:.2f}"
+
+
 def write_report(args, rows: list[dict], bindir: Path | None) -> None:
     methods = report_methods(rows)
     lines = [f"# The image step on a real clinical CT (POPI) with known breathing maps{' at ' + str(args.slice_mm) + ' mm slices' if args.slice_mm else ''}",
@@ -560,11 +607,15 @@ def write_report(args, rows: list[dict], bindir: Path | None) -> None:
              *[f"- command: `{c}`" for c in dict.fromkeys(r.get("benchmark_command", "") for r in rows) if c],
              f"- NiftyReg: {bindir or 'not run now'}; `-omp {args.threads}`; settings: {settings_line(methods) or 'none'}"
              + ("; rows marked * are kept from an earlier run on the same pair (`--append`)"
-                if any(r[m].get("earlier_run") for r in rows for m in r if is_method(m)) else ""),
-             "- scored inside the EE lung against the truth; surface: Hausdorff % of the EE lung height; r '–': the "
+                if any(r[m].get("earlier_run") for r in rows for m in r if is_method(m)) else "")
+             + ("; rows marked † score a reg_f3d control grid kept from an earlier run (`--rescore-niftyreg`), with "
+                "that run's time" if any(r[m].get("rescored") for r in rows for m in r if is_method(m)) else ""),
+             "- scored inside the EE lung against the truth; surface: Hausdorff % of the EE lung height, against the EI "
+             "mask's surface (real: its cut by the field of view left out; whole) and against the EE surface moved by "
+             "the true map (true: point-to-surface both ways, the cut left out); r '–': the "
              "map's true component is 0 everywhere (r undefined)",
-             "", "| map | method | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | RMS(ε_zz) | RMS(J) | u RMS (mm) | HD real % | HD whole % | inverted | time (s) | peak (GB) |",
-             "|---|---|" + "---|" * 14]
+             "", "| map | method | r(ε_xx) | r(ε_yy) | r(ε_zz) | r(ε_xy) | r(ε_xz) | r(ε_yz) | RMS(ε_zz) | RMS(J) | u RMS (mm) | HD real % | HD whole % | HD true % | inverted | time (s) | peak (GB) |",
+             "|---|---|" + "---|" * 15]
     for r in rows:
         for m in methods:
             if m not in r:
@@ -572,9 +623,10 @@ def write_report(args, rows: list[dict], bindir: Path | None) -> None:
             s = r[m]
             rs = " | ".join("–" if not np.isfinite(s["strain"][c]["r"]) else f"{s['strain'][c]['r']:.3f}"
                             for c in TENSOR_COMPONENTS)
-            lines.append(f"| {r['map']} | {m}{'*' if s.get('earlier_run') else ''} | {rs} | {s['strain']['zz']['rms']:.4f} | {s['rms_J']:.4f} | "
+            lines.append(f"| {r['map']} | {m}{'*' if s.get('earlier_run') else ''}{'†' if s.get('rescored') else ''} | {rs} | {s['strain']['zz']['rms']:.4f} | {s['rms_J']:.4f} | "
                          f"{s['displacement_rms_mm']:.3f} | {s['surface']['hausdorff_percent_real']:.2f} | "
-                         f"{s['surface']['hausdorff_percent_whole']:.2f} | {s.get('inverted_elements', 'n/a')} | "
+                         f"{s['surface']['hausdorff_percent_whole']:.2f} | "
+                         f"{_percent(s['surface'].get('hausdorff_percent_true'))} | {s.get('inverted_elements', 'n/a')} | "
                          f"{s['time_s']:.0f} | {s['peak_gb']:.2f} |")
     lines += ["", "Pairs:", ""] + [f"- `{r['map']}`: {r['description']}; grid {r['grid']} at "
                                     f"{[round(v, 3) for v in r['spacing']]} mm, {r['lung_voxels']} lung voxels, "
