@@ -71,6 +71,11 @@ def print_summary(summary: dict) -> None:
         print(f"field of view: cut ({cut}); whole surface "
               f"with the cut: Hausdorff {whole['hausdorff_mm']:.2f} mm ({whole['hausdorff_percent']:.2f} %), "
               f"mean {whole['mean_mm']:.2f} mm")
+    moved = summary.get("mask_surface_error")
+    if moved:  # the mesh smooths over what is narrower than a mesh size; the mask moved by the volume does not
+        print(f"EE mask moved by the displacement volume{' (real surface)' if cut else ''}: Hausdorff "
+              f"{moved['hausdorff_mm']:.2f} mm ({moved['hausdorff_percent']:.2f} %), HD95 {moved['hd95_mm']:.2f} mm, "
+              f"mean {moved['mean_mm']:.2f} mm")
     s = summary["strain"]
     print("strain mean±sd: " + ", ".join(f"{c} {s[c]['mean']:+.3f}±{s[c]['std']:.3f}" for c in ("xx", "yy", "zz", "J")))
     fine = summary.get("loads", {}).get("fine_info", {})

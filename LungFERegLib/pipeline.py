@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy import ndimage
 
 from . import distance, fem, masks, meshing, regions, resample, surfaces
 from . import field_of_view as fov
@@ -686,6 +687,7 @@ def register(
     stages.start("resampling")
     inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry,
                                              options.strain_volumes)
+    mask_errors = moved_mask_surface_error(lungs, grid_u, reference_geometry, ei_points, ei_triangles, ee_view, ei_view)
     stages.start("frames")
     frames = _frames(mesh, u, boundary, element_E, options, stages.sub)
     timings = stages.finish()
@@ -696,6 +698,7 @@ def register(
         summary["landmarks"] = {**landmark_summary(placed, residuals, options.landmark_weight), "radius_mm": radius}
     summary["frames"] = frames_.frame_table(frames, mesh)
     summary["field_of_view"] = _field_of_view_summary(cuts, problem, not _match_cut)
+    summary["mask_surface_error"] = mask_errors
     return RegistrationResult(
         ee_mesh=mesh, displacement=u, facets=facets, facet_regions=boundary.labels,
         element_strain={**element_strain, **element_stress}, reference_geometry=reference_geometry,
@@ -902,6 +905,35 @@ def _frames(mesh: TetMesh, u: np.ndarray, boundary: regions.BoundaryRegions, ele
     model = "neo-hookean" if options.material == "neo-hookean" else "linear"
     return frames_.compute_frames(mesh, u, request, model, element_E, options.poisson_ratio, boundary.fixed_nodes,
                                   options.solver, progress)
+
+
+def moved_mask_surface_error(lungs: _Lungs, grid_u: np.ndarray, reference_geometry: ImageGeometry,
+                             ei_points: np.ndarray, ei_triangles: np.ndarray, ee_view: fov.FieldOfView,
+                             ei_view: fov.FieldOfView) -> dict:
+    """The surface error of the EE mask's own surface moved by the output displacement volume
+    grid_u (k, j, i, 3) float32 LPS mm on ``reference_geometry``, against the EI mask's surface
+    (ei_points (p, 3) LPS mm, ei_triangles (t, 3)): what a user who warps the EE segmentation with
+    displacement.nii.gz gets. ``surface_error`` measures the mesh's boundary nodes, which smooth
+    over what is narrower than about a mesh size (a notch, the tip of a recess); this measures the
+    mask, so the two differ by what the mesh cannot hold. The EE surface is ``surfaces.mask_surface``
+    of the cleaned EE mask on its working grid at the EI surface's triangle size, the cut by a field
+    of view left out as for the mesh (``field_of_view.real_surface``). The keys of
+    ``distance.surface_errors`` without the per-node distances."""
+    size = min(lungs.ei_geometry.spacing)
+    ee_points, ee_triangles = surfaces.mask_surface(lungs.ee_mask, lungs.ee_geometry, size_mm=size)
+    ijk = reference_geometry.lps_to_index(ee_points)
+    low = np.clip(np.floor(ijk.min(axis=0)).astype(int) - 1, 0, None)  # (i, j, k): sample only the lung's box
+    high = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 2, reference_geometry.size)
+    block = grid_u[low[2]:high[2], low[1]:high[1], low[0]:high[0]]
+    coords = (ijk - low)[:, ::-1].T
+    moved = ee_points + np.stack([ndimage.map_coordinates(block[..., a], coords, order=1, mode="nearest",
+                                                          output=np.float64) for a in range(3)], axis=1)
+    kept_nodes, kept_vertices = fov.real_surface(ee_points, moved, ei_points, ee_view, ei_view)
+    errors = distance.surface_errors(moved, ei_points, ei_triangles, pred_triangles=ee_triangles,
+                                     characteristic_length_mm=lungs.height_mm, pred_kept=kept_nodes,
+                                     true_kept=kept_vertices)
+    errors.pop("per_node_mm")
+    return errors
 
 
 def _resampled(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stress: dict,

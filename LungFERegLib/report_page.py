@@ -88,8 +88,10 @@ def summary_tables(summary: dict, grid=None) -> list[tuple[str, list[str], list[
                    ["", "mean", "SD", "min", "max"], rows))
 
     error = _get(summary, "surface_error", default={})
-    tables.append(("Surface error (predicted EI surface to EI surface)", ["", "value"],
-                   [[label, _number(error[key], 4)] for key, label in
+    moved = _get(summary, "mask_surface_error", default={})  # the EE mask moved by the displacement volume
+    tables.append(("Surface error (predicted EI surface to EI surface)",
+                   ["", "mesh boundary", "EE mask moved by the displacement"],
+                   [[label, _number(error[key], 4), _number(moved.get(key), 4)] for key, label in
                     (("hausdorff_mm", "Hausdorff (mm)"), ("hausdorff_percent", "Hausdorff (% of the characteristic length)"),
                      ("hd95_mm", "HD95 (mm)"), ("mean_mm", "mean (mm)"),
                      ("characteristic_length_mm", "characteristic length (mm)")) if key in error]))

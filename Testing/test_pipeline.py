@@ -729,6 +729,27 @@ def test_the_image_step_meshes_finer_by_default_and_a_given_size_wins(cases):
     assert pipeline.mesh_size(case.ee_mask, case.geometry, RegistrationOptions(fine="image", mesh_size_mm=4.0)) == 4.0
 
 
+def test_the_moved_mask_surface_keeps_a_slit_that_the_mesh_smooths_over(cases):
+    """``summary["mask_surface_error"]``: the EE mask's own surface moved by the displacement volume.
+    A slit one voxel (0.6 mm) wide and 6 mm deep into a lung, in both masks, is narrower than the
+    2 mm mesh, which closes it: the mesh's surface error grows by about the slit's depth, while the
+    moved mask's stays under a voxel (the fit barely moves an unchanged lung)."""
+    case = cases("lps")
+    slit = case.ee_mask.copy()
+    slit[40:62, 24, 12:22] = False  # j = 24 plane, from beyond the lateral wall (i = 14) 8 voxels in
+    errors = {}
+    for name, mask in (("plain", case.ee_mask), ("slit", slit)):
+        result = pipeline.register(mask, case.geometry, mask, case.geometry,
+                                   RegistrationOptions(mesh_size_mm=COARSE, fine="none"),
+                                   fixed_mask=case.fixed_mask, fixed_geometry=case.geometry)
+        errors[name] = (result.summary["surface_error"], result.summary["mask_surface_error"])
+    (mesh_plain, mask_plain), (mesh_slit, mask_slit) = errors["plain"], errors["slit"]
+    assert mesh_slit["hausdorff_mm"] > mesh_plain["hausdorff_mm"] + 1.5
+    assert mask_slit["hausdorff_mm"] < 0.6 and mask_plain["hausdorff_mm"] < 0.6
+    assert mask_slit["hausdorff_percent"] == pytest.approx(
+        100 * mask_slit["hausdorff_mm"] / mask_slit["characteristic_length_mm"])
+
+
 def test_a_bad_thread_variable_is_refused_before_any_work(cases, monkeypatch):
     case = cases("lps")
     monkeypatch.setenv("LUNGFEREG_THREADS", "many")
