@@ -100,8 +100,8 @@ HYPERELASTIC_FAR_POWER = 4.0
 #: surface-driven steps cost what their mesh costs; the image step costs what its sampled voxels
 #: cost (``ImageOptions.max_voxels``), so it takes a finer mesh, which follows the strain near the
 #: lung wall that the coarser one smooths over. On the four real-CT pairs (benchmarks/real_ct.py,
-#: 2026-12-25) 110 k tets against 60 k: r(e_zz) 0.976 / 0.911 / 0.958 / 0.966 against 0.967 /
-#: 0.914 / 0.940 / 0.960, displacement RMS 0.15-0.23 mm against 0.18-0.30, the same run time; the
+#: 2026-12-25) 110 k tets against 60 k: r(e_zz) 0.976 / 0.916 / 0.958 / 0.968 against 0.967 /
+#: 0.914 / 0.940 / 0.960, displacement RMS 0.13-0.23 mm against 0.18-0.30, the same run time; the
 #: diaphragm pair's weak components get a little noisier (r(e_xx) 0.87 against 0.90), and 160 k tets
 #: add nothing there (r(e_zz) 0.976, r(e_xx) 0.84) at 1.6 times the time.
 MESH_TARGET_TETS = 60_000
@@ -687,7 +687,8 @@ def register(
     stages.start("resampling")
     inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry,
                                              options.strain_volumes)
-    mask_errors = moved_mask_surface_error(lungs, grid_u, reference_geometry, ei_points, ei_triangles, ee_view, ei_view)
+    mask_errors = moved_mask_surface_error(lungs.ee_mask, lungs.ee_geometry, grid_u, reference_geometry, ei_points,
+                                           ei_triangles, ee_view, ei_view, lungs.height_mm, ei_surface_size)
     stages.start("frames")
     frames = _frames(mesh, u, boundary, element_E, options, stages.sub)
     timings = stages.finish()
@@ -828,6 +829,9 @@ def mesh_size(ee_mask: np.ndarray, ee_geometry: ImageGeometry, options: Registra
     """The mesh size (mm) of the run: ``options.mesh_size_mm``, or for about ``MESH_TARGET_TETS``
     tets of the EE mask (k, j, i) on its grid, ``IMAGE_MESH_TARGET_TETS`` for the image step
     (``options.fine`` resolved)."""
+    if options.fine == "auto":
+        raise ValueError("mesh_size needs the resolved options: 'auto' becomes the image step when both CTs are "
+                         "given (pipeline._resolved_options)")
     target = IMAGE_MESH_TARGET_TETS if options.fine == "image" else MESH_TARGET_TETS
     return options.mesh_size_mm or meshing.default_mesh_size(ee_mask, ee_geometry, target)
 
@@ -907,20 +911,22 @@ def _frames(mesh: TetMesh, u: np.ndarray, boundary: regions.BoundaryRegions, ele
                                   options.solver, progress)
 
 
-def moved_mask_surface_error(lungs: _Lungs, grid_u: np.ndarray, reference_geometry: ImageGeometry,
-                             ei_points: np.ndarray, ei_triangles: np.ndarray, ee_view: fov.FieldOfView,
-                             ei_view: fov.FieldOfView) -> dict:
+def moved_mask_surface_error(ee_mask: np.ndarray, ee_geometry: ImageGeometry, grid_u: np.ndarray,
+                             reference_geometry: ImageGeometry, ei_points: np.ndarray, ei_triangles: np.ndarray,
+                             ee_view: fov.FieldOfView, ei_view: fov.FieldOfView, height_mm: float,
+                             size_mm: float) -> dict:
     """The surface error of the EE mask's own surface moved by the output displacement volume
     grid_u (k, j, i, 3) float32 LPS mm on ``reference_geometry``, against the EI mask's surface
     (ei_points (p, 3) LPS mm, ei_triangles (t, 3)): what a user who warps the EE segmentation with
     displacement.nii.gz gets. ``surface_error`` measures the mesh's boundary nodes, which smooth
     over what is narrower than about a mesh size (a notch, the tip of a recess); this measures the
     mask, so the two differ by what the mesh cannot hold. The EE surface is ``surfaces.mask_surface``
-    of the cleaned EE mask on its working grid at the EI surface's triangle size, the cut by a field
-    of view left out as for the mesh (``field_of_view.real_surface``). The keys of
+    of ee_mask (k, j, i) bool on ee_geometry (the pipeline's cleaned mask on its working grid, so
+    what is finer than that grid is gone here too) with triangles of size_mm (the EI surface's);
+    the cut by a field of view is left out as for the mesh (``field_of_view.real_surface``, the
+    views ee_view and ei_view); percentages of height_mm. Returns the keys of
     ``distance.surface_errors`` without the per-node distances."""
-    size = min(lungs.ei_geometry.spacing)
-    ee_points, ee_triangles = surfaces.mask_surface(lungs.ee_mask, lungs.ee_geometry, size_mm=size)
+    ee_points, ee_triangles = surfaces.mask_surface(ee_mask, ee_geometry, size_mm=size_mm)
     ijk = reference_geometry.lps_to_index(ee_points)
     low = np.clip(np.floor(ijk.min(axis=0)).astype(int) - 1, 0, None)  # (i, j, k): sample only the lung's box
     high = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 2, reference_geometry.size)
@@ -930,7 +936,7 @@ def moved_mask_surface_error(lungs: _Lungs, grid_u: np.ndarray, reference_geomet
                                                           output=np.float64) for a in range(3)], axis=1)
     kept_nodes, kept_vertices = fov.real_surface(ee_points, moved, ei_points, ee_view, ei_view)
     errors = distance.surface_errors(moved, ei_points, ei_triangles, pred_triangles=ee_triangles,
-                                     characteristic_length_mm=lungs.height_mm, pred_kept=kept_nodes,
+                                     characteristic_length_mm=height_mm, pred_kept=kept_nodes,
                                      true_kept=kept_vertices)
     errors.pop("per_node_mm")
     return errors

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import grid_around
+from scipy.spatial.transform import Rotation
 
-from LungFERegLib import accuracy, cli, fem, fit, meshing, phantom, pipeline, regions, resample
+from LungFERegLib import accuracy, cli, fem, fit, meshing, phantom, pipeline, regions, resample, surfaces
+from LungFERegLib import field_of_view as fov
 from LungFERegLib.geometry import TENSOR_COMPONENTS, ImageGeometry, lps_to_ras_points
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import TetMesh, facet_normals, node_components
@@ -727,11 +730,13 @@ def test_the_image_step_meshes_finer_by_default_and_a_given_size_wins(cases):
     assert size["distance-hyperelastic"] == pytest.approx(
         meshing.default_mesh_size(case.ee_mask, case.geometry, pipeline.MESH_TARGET_TETS))
     assert pipeline.mesh_size(case.ee_mask, case.geometry, RegistrationOptions(fine="image", mesh_size_mm=4.0)) == 4.0
+    with pytest.raises(ValueError, match="resolved options"):
+        pipeline.mesh_size(case.ee_mask, case.geometry, RegistrationOptions())
 
 
 def test_the_moved_mask_surface_keeps_a_slit_that_the_mesh_smooths_over(cases):
     """``summary["mask_surface_error"]``: the EE mask's own surface moved by the displacement volume.
-    A slit one voxel (0.6 mm) wide and 6 mm deep into a lung, in both masks, is narrower than the
+    A slit one voxel (0.6 mm) wide and 4-5 mm deep into a lung, in both masks, is narrower than the
     2 mm mesh, which closes it: the mesh's surface error grows by about the slit's depth, while the
     moved mask's stays under a voxel (the fit barely moves an unchanged lung)."""
     case = cases("lps")
@@ -748,6 +753,36 @@ def test_the_moved_mask_surface_keeps_a_slit_that_the_mesh_smooths_over(cases):
     assert mask_slit["hausdorff_mm"] < 0.6 and mask_plain["hausdorff_mm"] < 0.6
     assert mask_slit["hausdorff_percent"] == pytest.approx(
         100 * mask_slit["hausdorff_mm"] / mask_slit["characteristic_length_mm"])
+
+
+def test_the_moved_mask_surface_error_follows_an_affine_displacement_on_an_oblique_grid():
+    """``pipeline.moved_mask_surface_error`` samples the displacement volume in its frame and axis
+    order: an EE ellipsoid on an oblique grid of anisotropic voxels, the EI mask its image under
+    x -> A x + b and the volume u(x) = A x + b - x (k, j, i, 3) LPS: the moved surface lies on the
+    EI surface within about a voxel (1.1 mm; two masks rasterised apart); the same volume with its x and z components swapped, or reversed,
+    lies millimetres off."""
+    direction = tuple(Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix().ravel())
+    centre, semi = np.array([3.3, -5.2, 7.7]), np.array([14.0, 10.0, 8.0])
+    geometry = grid_around(centre, 24.0, (0.8, 1.1, 1.4), direction)
+    a = np.array([[1.06, 0.03, 0.0], [0.0, 0.97, 0.04], [0.02, 0.0, 1.12]])
+    b = np.array([1.5, -2.0, 3.0])
+    x = geometry.voxel_centres_lps()
+    ee = np.sum(((x - centre) / semi) ** 2, axis=-1) < 1
+    ei = np.sum((((x - b) @ np.linalg.inv(a).T - centre) / semi) ** 2, axis=-1) < 1
+    u = (x @ a.T + b - x).astype(np.float32)
+    size = min(geometry.spacing)
+    ei_points, ei_triangles = surfaces.mask_surface(ei, geometry, size_mm=size)
+
+    def error(volume):
+        return pipeline.moved_mask_surface_error(ee, geometry, volume, geometry, ei_points, ei_triangles, fov.UNCUT,
+                                                 fov.UNCUT, 2 * semi[2], size)
+
+    right = error(u)
+    assert np.abs(u).max() > 3.0
+    assert right["hausdorff_mm"] < 1.4 and right["mean_mm"] < 0.2, right  # about a voxel: two rasterised masks
+    assert right["hausdorff_percent"] == pytest.approx(100 * right["hausdorff_mm"] / (2 * semi[2]))
+    assert error(np.ascontiguousarray(u[..., ::-1]))["hausdorff_mm"] > 3.0
+    assert error(-u)["hausdorff_mm"] > 4.0
 
 
 def test_a_bad_thread_variable_is_refused_before_any_work(cases, monkeypatch):

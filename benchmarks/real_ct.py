@@ -465,11 +465,13 @@ def run_niftyreg(bindir: Path, paths: dict, setting: str, work: Path, logs: Path
         if not (cpp.exists() and record.exists()):
             return None
         run = json.loads(record.read_text()) | {"rescored": True}
+        if run.get("settings") != settings:
+            raise SystemExit(f"{cpp} was made with reg_f3d settings {run.get('settings')}, not {setting}'s {settings}")
     else:
         command = [bindir / "reg_f3d", "-ref", paths["ee_ct"], "-flo", paths["ei_ct"], "-cpp", cpp,
                    "-res", work / "res.nii.gz", "-omp", str(threads), *settings]
         wall, peak = machine_info.timed_subprocess(command, logs / f"reg_f3d_{'_'.join(settings) or 'default'}.log")
-        run = {"time_s": wall, "peak_gb": peak, "command": shlex.join(map(str, command))}
+        run = {"time_s": wall, "peak_gb": peak, "command": shlex.join(map(str, command)), "settings": settings}
     wall_disp, _ = machine_info.timed_subprocess([bindir / "reg_transform", "-ref", paths["ee_ct"], "-disp", cpp, disp],
                                                  logs / "reg_transform.log")
     if not rescore:
@@ -499,6 +501,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="keep the rows of the report's .json for maps not run now (a long benchmark in parts)")
     args = parser.parse_args(argv)
     unknown = set(args.niftyreg_settings.split(",")) - set(NIFTYREG_SETTINGS)
+    if args.rescore_niftyreg and args.skip_niftyreg:
+        parser.error("--rescore-niftyreg scores kept reg_f3d grids, which --skip-niftyreg skips; give one of them")
     if unknown:
         parser.error(f"unknown --niftyreg-settings {', '.join(sorted(unknown))}; known: {', '.join(NIFTYREG_SETTINGS)}")
     work = args.work or Path(tempfile.mkdtemp(prefix="real_ct_"))
@@ -541,6 +545,7 @@ def main(argv: list[str] | None = None) -> int:
                            "inverted_elements": summary.get("mesh", {}).get("inverted_elements"),
                            "fine": summary.get("options", {}).get("fine"),
                            "summary_surface_error": summary.get("surface_error"),
+                           "summary_mask_surface_error": summary.get("mask_surface_error"),
                            "field_of_view": summary.get("field_of_view"),
                            "ei_offset": {k: summary["loads"]["fine_info"].get(k) for k in ("ei_offset_HU", "ei_offset_suggested_HU")},
                            "timings_s": summary.get("timings_s")}
