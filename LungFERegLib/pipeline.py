@@ -100,9 +100,8 @@ HYPERELASTIC_FAR_POWER = 4.0
 #: surface-driven steps cost what their mesh costs; on a clinical CT (millions of lung voxels,
 #: sampled to ``ImageOptions.max_voxels``) the image step costs what its voxels cost, so it takes a
 #: finer mesh, which follows the strain near the lung wall that the coarser one smooths over (on
-#: the small phantom, 26 k lung voxels, it doubles the run, 14 -> 28 s of pipeline side by side
-#: under load; 62 k -> 123 k tets gave RMS(J) 0.043 -> 0.042 and r(e_xz) 0.78 -> 0.83 there,
-#: benchmarks/README.md). On the four real-CT pairs (benchmarks/real_ct.py,
+#: the small phantom, 26 k lung voxels, it costs: ``lungfereg demo`` takes 17 s against 10 s, for
+#: RMS(J) 0.043 against 0.046 and r(e_xz) 0.83 against 0.77). On the four real-CT pairs (benchmarks/real_ct.py,
 #: 2026-12-25) 110 k tets against 60 k: r(e_zz) 0.976 / 0.916 / 0.958 / 0.968 against 0.967 /
 #: 0.914 / 0.940 / 0.960, displacement RMS 0.13-0.23 mm against 0.18-0.30, the same run time; the
 #: diaphragm pair's weak components get a little noisier (r(e_xx) 0.87 against 0.90), and 160 k tets
