@@ -18,7 +18,6 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import ndimage
 
 from . import distance, fem, masks, meshing, regions, resample, surfaces
 from . import field_of_view as fov
@@ -929,13 +928,7 @@ def moved_mask_surface_error(ee_mask: np.ndarray, ee_geometry: ImageGeometry, gr
     views ee_view and ei_view); percentages of height_mm. Returns the keys of
     ``distance.surface_errors`` without the per-node distances."""
     ee_points, ee_triangles = surfaces.mask_surface(ee_mask, ee_geometry, size_mm=size_mm)
-    ijk = reference_geometry.lps_to_index(ee_points)
-    low = np.clip(np.floor(ijk.min(axis=0)).astype(int) - 1, 0, None)  # (i, j, k): sample only the lung's box
-    high = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + 2, reference_geometry.size)
-    block = grid_u[low[2]:high[2], low[1]:high[1], low[0]:high[0]]
-    coords = (ijk - low)[:, ::-1].T
-    moved = ee_points + np.stack([ndimage.map_coordinates(block[..., a], coords, order=1, mode="nearest",
-                                                          output=np.float64) for a in range(3)], axis=1)
+    moved = ee_points + resample.sample_field(grid_u, reference_geometry, ee_points, outside="nearest")
     kept_nodes, kept_vertices = fov.real_surface(ee_points, moved, ei_points, ee_view, ei_view)
     errors = distance.surface_errors(moved, ei_points, ei_triangles, pred_triangles=ee_triangles,
                                      characteristic_length_mm=height_mm, pred_kept=kept_nodes,

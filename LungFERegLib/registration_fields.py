@@ -24,10 +24,10 @@ from typing import Callable, Iterator
 import nibabel as nib
 import numpy as np
 import SimpleITK as sitk
-from scipy import ndimage
 
 from .geometry import ImageGeometry, lps_to_ras_points, ras_matrix_to_geometry, ras_to_lps_points
 from .io import InputError, atomic_file, geometry_of, write_image
+from .resample import sample_field
 from .strain import field_gradient, jacobian, linear_strain, strain_measures, tensor_components
 
 logger = logging.getLogger(__name__)
@@ -366,21 +366,14 @@ def _same_grid_exactly(a: ImageGeometry, b: ImageGeometry) -> bool:
 
 
 def _dense_sampler(u: np.ndarray, geometry: ImageGeometry) -> PointSampler:
-    """Trilinear sampler of a dense field (k, j, i, 3), nearest border value outside its grid (as
-    ``sample_field(..., outside="nearest")``), reading only the block the points fall in."""
-    size = np.asarray(geometry.size)
+    """Trilinear sampler of a dense field (k, j, i, 3), nearest border value outside its grid
+    (``sample_field(..., outside="nearest")``, which reads only the block the points fall in)."""
 
     def sample(points_lps: np.ndarray) -> np.ndarray:
         points_lps = np.asarray(points_lps, dtype=float).reshape(-1, 3)
         if not points_lps.size:
             return np.zeros((0, 3))
-        ijk = np.clip(geometry.lps_to_index(points_lps), 0.0, size - 1.0)
-        lo = np.floor(ijk.min(axis=0)).astype(np.int64)
-        hi = np.minimum(np.floor(ijk.max(axis=0)).astype(np.int64) + 2, size)
-        block = u[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]
-        coords = (ijk - lo)[:, ::-1].T
-        return np.stack([ndimage.map_coordinates(np.asarray(block[..., c], dtype=float), coords, order=1,
-                                                 mode="nearest") for c in range(3)], axis=1)
+        return sample_field(u, geometry, points_lps, order=1, outside="nearest")
 
     return sample
 

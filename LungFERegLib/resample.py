@@ -382,7 +382,8 @@ def sample_field(field: np.ndarray, geometry: ImageGeometry, points_lps: np.ndar
     order: spline order (1 = trilinear, 0 = nearest voxel, 3 = cubic).
     outside: points beyond the outermost voxel centres get NaN (``"nan"``, default) or the value
     at the nearest point of the grid (``"nearest"``, i.e. edge values extended).
-    Returns (n,) for a scalar field, (n, c) for a vector field.
+    Returns (n,) for a scalar field, (n, c) for a vector field. A trilinear read (order 1) reads
+    only the block of voxels around the points, so a few points on a clinical grid do not copy it.
     """
     field = np.asarray(field)
     if field.shape[:3] != tuple(geometry.array_shape):
@@ -393,9 +394,15 @@ def sample_field(field: np.ndarray, geometry: ImageGeometry, points_lps: np.ndar
     if points_lps.ndim != 2 or points_lps.shape[1] != 3:
         raise InputError(f"points must have shape (n, 3), got {points_lps.shape}")
     ijk = geometry.lps_to_index(points_lps)
-    coords = ijk[:, ::-1].T  # (3, n) in (k, j, i) order
+    block, coords = field, ijk[:, ::-1].T  # (3, n) in (k, j, i) order
+    if order == 1 and len(points_lps):  # edge values beyond the grid either way (mode "nearest")
+        size = np.asarray(geometry.size)
+        clipped = np.clip(ijk, 0.0, size - 1.0)
+        lo = np.floor(clipped.min(axis=0)).astype(np.int64)
+        hi = np.minimum(np.floor(clipped.max(axis=0)).astype(np.int64) + 2, size)
+        block, coords = field[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], (clipped - lo)[:, ::-1].T
     vector = field.ndim == 4
-    channels = [field[..., c] for c in range(field.shape[3])] if vector else [field]
+    channels = [block[..., c] for c in range(field.shape[3])] if vector else [block]
     sampled = np.stack([
         ndimage.map_coordinates(np.asarray(ch, dtype=float), coords, order=order, mode="nearest")
         for ch in channels
