@@ -392,7 +392,7 @@ def _fine_options(options: RegistrationOptions):
         return SpringsOptions()
     # the distance step translates the hilum unless it is held (deform: the hyperelastic step then releases it)
     distance = ImageOptions(alpha=DISTANCE_ALPHA, mass_preserving=False, hilum_translation=options.hilum != "fixed",
-                            match_resolution=False)  # signed distances are no voxel averages
+                            match_resolution=False, boundary_margin_voxels=0.0)  # signed distances are no voxel averages
     if fine in HYPERELASTIC_STEPS:
         surface = HyperelasticOptions(iterations=options.hyperelastic_iterations or HYPERELASTIC_ITERATIONS,
                                       release_hilum=options.hilum == "deform", far_power=options.hyperelastic_far_power,

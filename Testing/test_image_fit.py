@@ -602,3 +602,23 @@ def test_an_ei_scan_of_thicker_slices_is_compared_at_its_own_resolution(affine_c
                          _displacement_error(result, geometry, deep))
     assert errors[True][0] < 0.9 * errors[False][0], errors
     assert errors[True][1] < errors[False][1], errors
+
+
+def test_the_boundary_margin_grows_with_the_coarsest_slices_of_either_scan():
+    """Within about a slice of the wall a CT voxel mixes lung with chest wall: the image term keeps
+    1.5 mm on fine voxels and 1.5 of the coarsest voxel spacing of the two scans otherwise; the
+    distance step (signed distances, no partial volume) keeps 1.5 mm."""
+    def pair(ee_spacing, ei_spacing):
+        ee = ImageGeometry((4, 4, 4), ee_spacing, (0.0, 0.0, 0.0), tuple(OBLIQUE.ravel()))
+        ei = ImageGeometry((4, 4, 4), ei_spacing, (1.0, -2.0, 3.0), (1, 0, 0, 0, 1, 0, 0, 0, 1))
+        volume = np.zeros((4, 4, 4), np.float32)
+        return fit.ImagePair(volume, ee, volume, ei, volume > 0, ee)
+
+    options = fit.ImageOptions()
+    assert fit.image.boundary_margin(pair((0.6, 0.6, 0.6), (0.6, 0.6, 0.6)), options) == 1.5  # phantom voxels
+    assert fit.image.boundary_margin(pair((0.98, 0.98, 2.0), (0.98, 0.98, 2.0)), options) == pytest.approx(3.0)
+    assert fit.image.boundary_margin(pair((0.98, 2.0, 0.98), (0.7, 0.7, 0.7)), options) == pytest.approx(3.0)  # any axis
+    assert fit.image.boundary_margin(pair((0.98, 0.98, 2.0), (0.8, 0.8, 3.0)), options) == pytest.approx(4.5)  # EI slices
+    distance = pipeline._fine_options(RegistrationOptions(fine="distance"))
+    assert fit.image.boundary_margin(pair((0.98, 0.98, 2.0), (0.8, 0.8, 3.0)), distance) == 1.5
+    assert fit.DistanceHyperelasticOptions().distance.boundary_margin_voxels == 0.0

@@ -123,7 +123,13 @@ class ImageOptions:
     other phantoms are the held-out check in benchmarks/fine_methods.py.
     boundary_margin_mm: voxels closer than this to the lung boundary are left out of the image
     term: mapped slightly off the EI lung they would compare parenchyma with chest wall; the
-    surface term holds the boundary.
+    surface term holds the boundary. boundary_margin_voxels: and closer than this many of the
+    coarsest voxel spacing of the two CTs (``boundary_margin``): within about a slice of the
+    wall a CT voxel mixes lung with chest wall, which the mass-preserving term would scale by 1 / J
+    as if it were lung, so the fit under-expands the outer lung to dilute it. On the real-CT pairs
+    (2 mm slices, so 3 mm instead of 1.5) this removed most of the J bias of the outer 15 mm
+    (`rib-cage`: mean J error -0.0087 -> -0.0018, RMS(J) 0.0129 -> 0.0094); 5 mm lost too much
+    of the wall. Phantoms on 0.6 mm voxels keep 1.5 mm.
     max_voxels: above this many lung voxels the image term uses a fixed-seed random sample of them
     (as registration packages sample a percentage), so a clinical CT with millions of lung voxels
     costs no more memory and time per iteration than this many.
@@ -155,6 +161,7 @@ class ImageOptions:
     beta: float = 1.0
     smoothness: float = 30.0
     boundary_margin_mm: float = 1.5
+    boundary_margin_voxels: float = 1.5
     max_voxels: int = 250_000
     motion_margin_mm: float = 10.0
     fit_offset: bool = False
@@ -187,12 +194,19 @@ class _LungVoxels:
     n_lung_voxels: int
 
 
+def boundary_margin(images: ImagePair, options: ImageOptions) -> float:
+    """The image term's margin (mm) from the EE lung boundary: ``boundary_margin_mm``, or
+    ``boundary_margin_voxels`` times the largest voxel spacing of the two CTs when that is wider."""
+    coarsest = max(max(images.ee_geometry.spacing), max(images.ei_geometry.spacing))
+    return max(options.boundary_margin_mm, options.boundary_margin_voxels * coarsest)
+
+
 def _lung_voxels(mesh: TetMesh, images: ImagePair, options: ImageOptions) -> _LungVoxels:
     """The EE CT voxels inside the mesh deeper than the boundary margin in the EE lung mask, a
     fixed-seed random sample of ``max_voxels`` of them when there are more."""
     flat, tet_of_voxel, weights = locate_inside(mesh, images.ee_geometry)
     depth = _lung_depth(images.ee_lung, images.ee_lung_geometry, flat, images.ee_geometry)
-    keep = depth > options.boundary_margin_mm
+    keep = depth > boundary_margin(images, options)
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]
     n_lung_voxels = int(flat.size)
     if flat.size > options.max_voxels:
@@ -482,7 +496,8 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
                                                              translations)
         history.append(surface_plane_rms(u, surf, target, tree))
     info = {"levels_mm": list(options.levels_mm), "iterations_per_level": list(counts), "alpha": options.alpha,
-            "beta": options.beta, "image_rms_HU": image_rms, "coarse_grid_mm": grid_mm,
+            "beta": options.beta, "boundary_margin_mm": boundary_margin(images, options),
+            "image_rms_HU": image_rms, "coarse_grid_mm": grid_mm,
             "level_unknowns": level_unknowns, "n_voxels": int(lung.flat.size), "n_lung_voxels": lung.n_lung_voxels,
             "ee_ct_crop_size": list(ee_geometry.size), "ei_ct_crop_size": list(ei_geometry.size),
             "ei_offset_HU": offset if options.fit_offset else None,

@@ -36,7 +36,8 @@ class DistanceHyperelasticOptions:
     distances: no density 1/J), then the hyperelastic step's (by default ``AFTER_DISTANCE``: the
     distance step has brought the surface close)."""
 
-    distance: ImageOptions = field(default_factory=lambda: ImageOptions(mass_preserving=False))
+    distance: ImageOptions = field(default_factory=lambda: ImageOptions(mass_preserving=False,
+                                                                        boundary_margin_voxels=0.0))
     hyperelastic: HyperelasticOptions = field(default_factory=lambda: HyperelasticOptions(**AFTER_DISTANCE))
 
 
