@@ -734,7 +734,8 @@ def fe_metrics(entry: dict) -> dict:
             "loads_coarse_kPa": s["loads"]["coarse"], "loads_fine": s["loads"]["fine"],
             "coarse_rms_residual_mm": s["loads"]["coarse_rms_residual_mm"],
             "fine_rms_residual_mm": s["loads"]["fine_rms_residual_mm"], "regions": s["regions"],
-            "surface_error": s["surface_error"], "strain": s["strain"], "masks": s["masks"],
+            "surface_error": s["surface_error"], "mask_surface_error": s.get("mask_surface_error"),
+            "strain": s["strain"], "masks": s["masks"],
             "timings_s": s["timings_s"], "wall_s": entry["wall_s"], "command": entry["command"]}
 
 
@@ -993,17 +994,18 @@ def write_report(path: Path, cases: dict, info: dict) -> None:
     fe_start = len(L)  # the FE sections, left out when there are no FE runs (--fine "")
     L += ["## FE runs: mesh, fit, surface error, strain, time", "",
           "| case | fine | nodes | tets | h (mm) | min / max dihedral | inverted after fit | HD (mm) | HD % | HD95 | "
-          "mean | coarse / fine RMS residual (mm) | EI/EE volume (masks) | predicted / EE volume | J mean ± SD | "
-          "ε_zz mean ± SD | solver | total (s) |", "|" + "---|" * 18]
+          "mean | HD % moved EE mask | coarse / fine RMS residual (mm) | EI/EE volume (masks) | predicted / EE volume | "
+          "J mean ± SD | ε_zz mean ± SD | solver | total (s) |", "|" + "---|" * 19]
     for name, case in cases.items():
         for label, run in case["runs"].items():
             if "error" in run:
-                L.append(f"| {name} | {label} | failed: {run['error']} |" + " |" * 16)
+                L.append(f"| {name} | {label} | failed: {run['error']} |" + " |" * 17)
                 continue
             mm, e, s = run["mesh"], run["surface_error"], run["strain"]
             L.append(f"| {name} | {label} | {mm['nodes']} | {mm['tets']} | {run['mesh_size_mm']:.2f} | "
                      f"{mm['min_dihedral_deg']:.1f} / {mm['max_dihedral_deg']:.1f} | {mm['inverted_elements']} | "
                      f"{e['hausdorff_mm']:.1f} | {e['hausdorff_percent']:.2f} | {e['hd95_mm']:.2f} | {e['mean_mm']:.2f} | "
+                     f"{_f((run.get('mask_surface_error') or {}).get('hausdorff_percent'))} | "
                      f"{run['coarse_rms_residual_mm']:.2f} / {run['fine_rms_residual_mm']:.2f} | "
                      f"{run['masks']['volume_ratio']:.3f} | {mm['predicted_volume_mm3'] / mm['volume_mm3']:.3f} | "
                      f"{s['J']['mean']:.3f} ± {s['J']['std']:.3f} | {s['zz']['mean']:.3f} ± {s['zz']['std']:.3f} | "
