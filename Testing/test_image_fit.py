@@ -600,6 +600,8 @@ def test_an_ei_scan_of_thicker_slices_is_compared_at_its_own_resolution(affine_c
         deep = _deep_lung(result, ee_mask, geometry)
         errors[match] = (float(np.sqrt(np.mean((result.grid_strain["J"][deep] - truth) ** 2))),
                          _displacement_error(result, geometry, deep))
+        # the image term's margin from the wall follows the EI scan's thick slices (1.5 of them)
+        assert result.summary["loads"]["fine_info"]["boundary_margin_mm"] == pytest.approx(1.5 * 3 * geometry.spacing[2])
     assert errors[True][0] < 0.9 * errors[False][0], errors
     assert errors[True][1] < errors[False][1], errors
 
