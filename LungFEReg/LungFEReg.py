@@ -187,8 +187,9 @@ class Mesher(enum.Enum):
 
 class Hilum(enum.Enum):
     """What the fixed airway/hilum region may do (LungFERegLib.pipeline.HILUM_MODES): stay put,
-    shift with its lung, or also deform with the surface in the hyperelastic step; auto: shift
-    with the image step (both CTs), deform with distance-hyperelastic, else stay put."""
+    shift with its lung, or also deform (with the surface in the hyperelastic step, with the CTs
+    in the image step); auto: deform with the image step (both CTs) and with
+    distance-hyperelastic, else stay put."""
 
     AUTO = "auto"
     FIXED = "fixed"

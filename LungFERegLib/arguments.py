@@ -94,9 +94,10 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
                    help="fixed: the airway/hilum region does not move; translate: each lung may also shift "
                         "rigidly, fitted with the loads and by the image step (scans whose airways are not at "
                         "the same place, e.g. pre-aligned per phase or a patient who moved); deform: as "
-                        "translate, then the hyperelastic step lets the hilum follow the EI surface too (needs "
-                        "--fine hyperelastic); auto (default): translate with the image step (both CTs), deform "
-                        "with distance-hyperelastic (the masks-only default), else fixed")
+                        "translate, then the fine step lets the hilum move too: with the EI surface in the hyperelastic "
+                        "step, with the CTs in the image step (needs --fine hyperelastic or image); auto "
+                        "(default): deform with the image step (both CTs) and with distance-hyperelastic (the "
+                        "masks-only default), else fixed")
     p.add_argument("--fit-hu-offset", action=argparse.BooleanOptionalAction, default=True,
                    help="image step: also fit one HU offset of the EI CT against the EE CT (default on), for "
                         "scans from different scanners or protocols: mass preservation reads absolute HU, so an "

@@ -78,18 +78,25 @@ DISTANCE_ALPHA = 0.1
 #: with it, may also translate rigidly, fitted with the loads (fit.coarse.translation_modes) and
 #: refitted by the pressure field and the image step (with u, from the CTs); for scans whose
 #: airways are not at the same place, e.g. per-phase pre-aligned data sets. "deform": as translate
-#: in the coarse fit (and the distance step), then the hyperelastic step releases the hilum, which
-#: follows the surface springs like the rest of the boundary (fit.hyperelastic, release_hilum), for
-#: scans whose hilum is not a rigidly moved copy of the EE one; needs a hyperelastic step. "auto"
-#: (default): ``AUTO_HILUM``.
+#: in the coarse fit (and the distance step), then the fine step releases the hilum: in the
+#: hyperelastic step it follows the surface springs like the rest of the boundary (fit.hyperelastic,
+#: release_hilum), in the image step the CTs like the rest of the lung (fit.image, release_hilum);
+#: for scans whose hilum is not a rigidly moved copy of the EE one; needs one of
+#: ``HILUM_RELEASING_STEPS``. "auto" (default): ``AUTO_HILUM``.
 HILUM_MODES = ("auto", "fixed", "translate", "deform")
-#: "auto"'s hilum per fine step, "fixed" for the others. The image step translates it: the CTs show
-#: where it went (on phantoms with a still hilum it stays within 0.1 mm). distance-hyperelastic
+#: the fine steps that can release the hilum (``--hilum deform``)
+HILUM_RELEASING_STEPS = (*HYPERELASTIC_STEPS, "image")
+#: "auto"'s hilum per fine step, "fixed" for the others. The image step releases it: the CTs show
+#: where it went and how it stretched (on the four real-CT maps, where the airways move and stretch
+#: with the tissue, r(e_zz) 0.980 / 0.919 / 0.966 / 0.975 translated -> 0.991 / 0.931 / 0.980 / 0.986
+#: released, displacement 0.135 / 0.122 / 0.208 / 0.119 -> 0.110 / 0.102 / 0.184 / 0.105 mm; on
+#: the five phantoms, whose hilum is still, r(e_zz) 0.990 -> 0.989 and RMS(J) 0.041 -> 0.043 on the
+#: mean). distance-hyperelastic
 #: deforms it: on the real masks the hilum moved (COPD 1-3 TRE 8.52 / 12.46 / 3.77 mm deformed, 10.95 /
 #: 13.47 / 4.19 held, on the lattice), though on the phantoms, whose hilum is still, holding it is
 #: closer (r(e_zz) 0.89 against 0.74). The other masks-only steps hold it: masks alone cannot tell
 #: a moved hilum from a deformation, and their measurements were made so.
-AUTO_HILUM = {"image": "translate", "distance-hyperelastic": "deform"}
+AUTO_HILUM = {"image": "deform", "distance-hyperelastic": "deform"}
 #: the hyperelastic steps' far power when none is given (``RegistrationOptions.hyperelastic_far_power``):
 #: on the real masks it lowers the Hausdorff distance (distance-hyperelastic on the lattice, N25 5.36 ->
 #: 4.41 %, COPD 1 3.49 -> 3.13 %, the TRE within 0.01 mm); on the phantoms it changes nothing (no EI
@@ -401,7 +408,8 @@ def _fine_options(options: RegistrationOptions):
     if fine == "displacement":
         return DisplacementOptions()
     if fine == "image":
-        return ImageOptions(fit_offset=options.fit_hu_offset, hilum_translation=options.hilum == "translate")
+        return ImageOptions(fit_offset=options.fit_hu_offset, hilum_translation=options.hilum == "translate",
+                            release_hilum=options.hilum == "deform")
     if fine == "distance":  # signed distances are no densities, and no scanner calibrates them
         return distance
     return NoOptions()
@@ -757,9 +765,10 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
     elif options.hyperelastic_far_power and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-far-power weights the hyperelastic step's springs, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
-    if options.hilum == "deform" and options.fine not in HYPERELASTIC_STEPS:
-        raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step, but the fine "
-                         f"step is '{options.fine}': use --fine hyperelastic, or --hilum translate")
+    if options.hilum == "deform" and options.fine not in HILUM_RELEASING_STEPS:
+        raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step or the CTs in "
+                         f"the image step, but the fine step is '{options.fine}': use --fine hyperelastic or "
+                         "--fine image, or --hilum translate")
     if options.hyperelastic_iterations is not None and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")

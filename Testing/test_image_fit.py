@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from LungFERegLib import fem, fit
-from LungFERegLib import pipeline
+from LungFERegLib import pipeline, regions
 from LungFERegLib.geometry import ImageGeometry
 from LungFERegLib.io import InputError
 from LungFERegLib.mesh import interior_faces
@@ -190,7 +190,7 @@ def test_image_step_recovers_a_constant_strain_field(affine_case, image_run):
     truth = strain_measures(AFFINE - np.eye(3))
     image = image_run
     surface_only = _register(affine_case, "pressure-field")
-    assert (image.summary["options"]["hilum"], surface_only.summary["options"]["hilum"]) == ("translate", "fixed")
+    assert (image.summary["options"]["hilum"], surface_only.summary["options"]["hilum"]) == ("deform", "fixed")
     deep = _deep_lung(image, ee_mask, geometry)
     assert image.summary["mesh"]["inverted_elements"] == 0
     errors = {}
@@ -286,12 +286,13 @@ def test_an_hu_offset_between_the_scans_is_fitted_by_default_and_reported_withou
     assert rms_J(ignored) > 2.0 * rms_J(fitted), (rms_J(ignored), rms_J(fitted))
 
 
-def test_the_image_step_fits_a_moved_hilum_by_default(affine_case, image_run):
+def test_the_image_step_fits_a_moved_hilum(affine_case, image_run):
     """An EI scan of the same map with the whole lung, hilum included, moved by t = (2.5, -1.5,
     3.0) mm (a carina that moved between the phases): with --hilum fixed the fit cannot follow it
-    there; by default (auto: translate with the CTs) the image step fits each lung's hilum
-    translation with u (the coarse fit's shift corrected) and recovers t and the displacement
-    field; where the hilum did not move it stays within 0.2 mm of the fixed-hilum fit."""
+    there; with --hilum translate the image step fits each lung's hilum translation with u (the
+    coarse fit's shift corrected) and recovers t; by default (auto: deform, the hilum released to
+    the CTs) it recovers the displacement field as closely. Where the hilum did not move the
+    default is closer to the truth than the fixed-hilum fit."""
     geometry, ee_mask, _, fixed, ee_ct, _ = affine_case
     t = np.array([2.5, -1.5, 3.0])
     x = geometry.voxel_centres_lps().reshape(-1, 3)
@@ -309,18 +310,60 @@ def test_the_image_step_fits_a_moved_hilum_by_default(affine_case, image_run):
         return float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))))
 
     held = _register(moved, "image", hilum="fixed")
-    translated = _register(moved, "image")
-    assert translated.summary["options"]["hilum"] == "translate"  # auto, resolved
+    translated = _register(moved, "image", hilum="translate")
+    released = _register(moved, "image")
+    assert released.summary["options"]["hilum"] == "deform"  # auto, resolved
     info = translated.summary["loads"]["fine_info"]
     (lung, shift), = translated.summary["loads"]["hilum_shift_mm"].items()
     assert set(info["hilum_translation_mm"]) == {lung}
     np.testing.assert_allclose(shift, t, atol=0.2)  # within 0.11 mm
-    assert translated.summary["mesh"]["inverted_elements"] == 0
-    assert rms(translated) < 0.15 and rms(held) > 5 * rms(translated), (rms(held), rms(translated))  # 0.09, 0.93
-    # a hilum that did not move stays put: on the unmoved pair the default fits the fixed hilum's map
+    for result in (translated, released):
+        assert result.summary["mesh"]["inverted_elements"] == 0
+        assert rms(result) < 0.15 and rms(held) > 5 * rms(result), (rms(held), rms(result))  # 0.09, 0.93
+    hilum_nodes = np.unique(released.facets[released.facet_regions == regions.FIXED])
+    np.testing.assert_allclose(released.displacement[hilum_nodes].mean(axis=0), t, atol=0.3)
+    # a hilum point that did not move: on the unmoved pair (x = c + A (X - c), c in the hilum) the
+    # released hilum is closer to the truth than the held one, whose ball cannot stretch about c
     still = _register(affine_case, "image", hilum="fixed")
-    assert np.linalg.norm(image_run.summary["loads"]["hilum_shift_mm"][lung]) < 0.2  # 0.12
-    np.testing.assert_allclose(image_run.grid_displacement[deep], still.grid_displacement[deep], atol=0.2)
+    errors = (_displacement_error(image_run, geometry, deep), _displacement_error(still, geometry, deep))
+    assert errors[0] < 0.05 and errors[0] < errors[1], errors  # 0.026, 0.085 mm
+
+
+def test_a_released_hilum_follows_the_cts_where_a_translation_cannot(affine_case):
+    """--hilum deform with the image step: no node is held, so the hilum region stretches with the
+    lung. The map x = A X about the lung's centre moves a 6 mm hilum ball on the medial surface by
+    (A - I) X, a shift of about 0.8 mm plus a stretch of up to 0.6 mm across the ball, which one
+    translation per lung cannot follow; the released hilum does, the interior gets closer too, and
+    the summary says how far the hilum moved."""
+    geometry, ee_mask, _, _, ee_ct, _ = affine_case
+    x = geometry.voxel_centres_lps().reshape(-1, 3)
+    hilum = np.array([RADII[0], 0.0, 0.0])
+    fixed = (np.linalg.norm(x - hilum, axis=1) <= 6.0).reshape(geometry.array_shape)
+    X_of_x = x @ np.linalg.inv(AFFINE).T
+    ei_mask = (((X_of_x / RADII) ** 2).sum(axis=1) <= 1.0).reshape(geometry.array_shape)
+    ei_inside = (_texture(X_of_x) + 1000.0) / np.linalg.det(AFFINE) - 1000.0
+    ei_ct = np.where(ei_mask, ei_inside.reshape(geometry.array_shape), 40.0)
+    case = (geometry, ee_mask, ei_mask, fixed, ee_ct, ei_ct)
+    runs = {hilum_mode: _register(case, "image", hilum=hilum_mode) for hilum_mode in ("translate", "deform")}
+    translated, released = runs["translate"], runs["deform"]
+
+    def hilum_error(result) -> float:  # RMS (mm) at the hilum's nodes against u = (A - I) X
+        nodes = np.unique(result.facets[result.facet_regions == regions.FIXED])
+        expected = result.ee_mesh.points[nodes] @ (AFFINE - np.eye(3)).T
+        return float(np.sqrt(np.mean(np.sum((result.displacement[nodes] - expected) ** 2, axis=1))))
+
+    info = released.summary["loads"]["fine_info"]
+    assert released.summary["options"]["hilum"] == "deform" and info["hilum_released"]
+    assert "hilum_translation_mm" not in info and not translated.summary["loads"]["fine_info"]["hilum_released"]
+    assert 0.0 < info["hilum_motion_mm"]["mean"] <= info["hilum_motion_mm"]["max"]
+    errors = {name: hilum_error(result) for name, result in runs.items()}
+    assert errors["deform"] < 0.2 * errors["translate"], errors  # 0.03 against 0.64 mm
+    deep = _deep_lung(released, ee_mask, geometry)
+    expected = geometry.voxel_centres_lps()[deep] @ (AFFINE - np.eye(3)).T
+    interior = {name: float(np.sqrt(np.mean(np.sum((result.grid_displacement[deep] - expected) ** 2, axis=1))))
+                for name, result in runs.items()}
+    assert interior["deform"] < 0.6 * interior["translate"], interior  # 0.03 against 0.15 mm
+    assert released.summary["mesh"]["inverted_elements"] == 0
 
 
 def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):

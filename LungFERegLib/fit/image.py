@@ -152,6 +152,11 @@ class ImageOptions:
     carina moves between the phases (not in one scanner frame, or a patient who moved); reported
     as ``hilum_translation_mm`` ({lung: [x, y, z]}), and with the previous fit's shift as
     ``hilum_shift_mm``. Off: the hilum keeps the previous fit's position. ``--hilum translate``.
+    release_hilum: no node is held: the hilum nodes move with the CTs like the rest of the lung
+    (the image and surface terms fix the rigid motions the elastic and smoothness terms leave
+    free); reported as ``hilum_motion_mm`` (mean, max of how far they left the previous fit's
+    position). ``--hilum deform``. It wins over the translation wherever the lung turns or stretches
+    about its hilum (README, *A real clinical CT*).
     mass_preserving: the EI intensity scales by 1 / J (CT densities); False for images that are no
     densities (the distance step's signed distances), which are compared as they are."""
 
@@ -167,6 +172,7 @@ class ImageOptions:
     fit_offset: bool = False
     coarse_grid: float | None = 3.0
     hilum_translation: bool = False
+    release_hilum: bool = False
     mass_preserving: bool = True
     match_resolution: bool = True
 
@@ -379,7 +385,8 @@ class _Bordered:
 
 def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, problem: FitProblem,
                         u: np.ndarray, offset: float, count: int, basis, controls, nodal_solver,
-                        fit_offset: bool, report, translations: sp.csr_matrix | None = None) -> tuple:
+                        fit_offset: bool, report, translations: sp.csr_matrix | None = None,
+                        fixed_nodes: np.ndarray | None = None) -> tuple:
     """``count`` modified Gauss-Newton iterations of one level from u (n, 3) mm and the EI CT's
     HU offset: the matrix (and the border of the offset and hilum translations T (3n, 3L), if
     fitted: ``_Bordered``) frozen at the first iteration, a backtracking line search that lowers
@@ -387,7 +394,7 @@ def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, pr
     offset, the last accepted ImageState, nodal solver)."""
     mesh, surf, target = problem.mesh, problem.surface, problem.target
     tree = target.tree
-    fixed_dofs = node_dofs(problem.regions.fixed_nodes)
+    fixed_dofs = node_dofs(problem.regions.fixed_nodes if fixed_nodes is None else fixed_nodes)
     state = mismatch.state(u, offset)
     border = None
     for iteration in range(count):
@@ -473,12 +480,13 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
     image_rms: list[float] = []
     total = sum(counts)
     nodal_solver, offset, level_unknowns = None, 0.0, []
-    fixed = problem.regions.fixed_nodes
-    translations, lungs = hilum_translations(mesh, fixed) if options.hilum_translation else (None, None)
-    fixed_free = 3 * n - len(node_dofs(problem.regions.fixed_nodes))
+    fixed = np.zeros(0, dtype=np.intp) if options.release_hilum else problem.regions.fixed_nodes
+    translations, lungs = (hilum_translations(mesh, fixed) if options.hilum_translation and not options.release_hilum
+                           else (None, None))
+    fixed_free = 3 * n - len(node_dofs(fixed))
     for sigma, count, spacing in zip(options.levels_mm, counts, bases):
         basis, controls = ((None, None) if spacing is None
-                           else trilinear_basis(mesh.points, spacing, problem.regions.fixed_nodes))
+                           else trilinear_basis(mesh.points, spacing, fixed))
         level_unknowns.append(fixed_free if basis is None else basis.shape[1])
         mismatch = ImageMismatch.at_level(sigma, ee_ct, ee_geometry, ei_ct, ei_geometry, tuple(kji.T), mesh=mesh,
                                           shape_gradients=gradients, voxels=voxels, tet_of_voxel=lung.tet_of_voxel,
@@ -493,7 +501,7 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
 
         u, offset, state, nodal_solver = _gauss_newton_level(mismatch, regularisers, problem, u, offset, count, basis,
                                                              controls, nodal_solver, options.fit_offset, report,
-                                                             translations)
+                                                             translations, fixed)
         history.append(surface_plane_rms(u, surf, target, tree))
     info = {"levels_mm": list(options.levels_mm), "iterations_per_level": list(counts), "alpha": options.alpha,
             "beta": options.beta, "boundary_margin_mm": boundary_margin(images, options),
@@ -502,7 +510,11 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
             "ee_ct_crop_size": list(ee_geometry.size), "ei_ct_crop_size": list(ei_geometry.size),
             "ei_offset_HU": offset if options.fit_offset else None,
             "ei_offset_suggested_HU": offset + mismatch.best_shift(state), "start_scale": start_scale,
-            "start_radius_mm": start_radius}
+            "start_radius_mm": start_radius, "hilum_released": bool(options.release_hilum)}
+    if options.release_hilum:  # how far the released hilum left its previous position
+        hilum = problem.regions.fixed_nodes
+        moved = np.linalg.norm(u[hilum] - previous.displacement[hilum], axis=1)
+        info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
     if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
         moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
         info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
