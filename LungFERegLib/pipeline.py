@@ -657,10 +657,13 @@ def register(
     if options.fine in DISTANCE_STEPS:
         images = distance_images(lungs.ee_mask, lungs.ee_geometry, lungs.ei_mask, lungs.ei_geometry,
                                  lungs.ei_volume_mm3 / lungs.ee_volume_mm3)
-    else:
-        images = (None if ee_ct is None or ei_ct is None else
-                  ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
-                            lungs.ee_geometry))
+        located = None
+    elif ee_ct is None or ei_ct is None:
+        images, located = None, None
+    else:  # the CT voxels in the mesh, located once for the image step and the output volumes
+        located = resample.locate_inside(mesh, reference_geometry)
+        images = ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
+                           lungs.ee_geometry, ee_voxels_in_mesh=located)
     problem = build_problem(mesh, boundary, target_surface(ei_points, ei_triangles, view=fit_ei_view), element_E,
                             options.poisson_ratio, meshed.size_mm, lung_height_mm=lungs.height_mm,
                             solver_method=options.solver,
@@ -679,6 +682,7 @@ def register(
                       stages.sub)
     stages.start("fine_fit")
     fine = _fine_step(problem, coarse, options, stages.sub)
+    problem = replace(problem, images=None)  # not read again: free the located voxels before the outputs
     stages.start("strain")
     u = fine.displacement
     gradient, element_strain, n_inverted = _strain(mesh, u, options)
@@ -695,7 +699,8 @@ def register(
     node_distance = errors.pop("per_node_mm")
     stages.start("resampling")
     inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry,
-                                             options.strain_volumes)
+                                             options.strain_volumes, located)
+    del located, images  # mesh_to_grid keeps what it needs of the location
     mask_errors = moved_mask_surface_error(lungs.ee_mask, lungs.ee_geometry, grid_u, reference_geometry, ei_points,
                                            ei_triangles, ee_view, ei_view, lungs.height_mm, ei_surface_size)
     stages.start("frames")
@@ -947,16 +952,17 @@ def moved_mask_surface_error(ee_mask: np.ndarray, ee_geometry: ImageGeometry, gr
 
 
 def _resampled(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stress: dict,
-               reference_geometry: ImageGeometry, strain_volumes: str = "nodal"):
+               reference_geometry: ImageGeometry, strain_volumes: str = "nodal", located: tuple | None = None):
     """Resampling stage: (voxels inside the mesh (k, j, i) bool, the displacement (k, j, i, 3)
     float32 LPS mm on the reference grid, the strain and ``GRID_STRESS`` volumes built when used,
-    as ``strain_volumes`` (one of ``STRAIN_VOLUMES``) says)."""
+    as ``strain_volumes`` (one of ``STRAIN_VOLUMES``) says). located: the grid's voxels in the
+    mesh (``resample.locate_inside``) when already found."""
     # float32 on the grid (what the files hold): a clinical CT grid has ~10^8 voxels; the strain
     # volumes stay compact (resample.GriddedCellFields) and are built one at a time when used
     inside, point_grid, grid_strain = resample.mesh_to_grid(
         mesh, reference_geometry, {"displacement": u},
         {**element_strain, **{name: element_stress[name] for name in GRID_STRESS}}, cell_dtype=np.float32,
-        point_dtype=np.float32, recover_cell_fields=strain_volumes == "nodal")
+        point_dtype=np.float32, recover_cell_fields=strain_volumes == "nodal", located=located)
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")

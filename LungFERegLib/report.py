@@ -221,6 +221,17 @@ def view_plane(volume: np.ndarray, view: View) -> np.ndarray:
     return oriented(np.take(volume, view.index, axis=view.normal_axis), view)
 
 
+#: the lung voxels a map's colour scale and the histograms read: every k-th, about this many (the
+#: percentiles and shares of a clinical lung's millions of voxels need no more)
+SAMPLED_VOXELS = 1_000_000
+
+
+def sampled_values(grid_strain, name: str) -> np.ndarray:
+    """Field ``name`` of a ``resample.GriddedCellFields`` at every k-th lung voxel, about
+    ``SAMPLED_VOXELS`` of them (all of a small lung)."""
+    return grid_strain.inside_values(name, step=max(1, grid_strain.flat.size // SAMPLED_VOXELS))
+
+
 def colour_scale(values: np.ndarray, name: str):
     """(colour map name, matplotlib ``Normalize``) of a map from the values (v,) of all lung
     voxels, from their 2nd to their 98th percentile. J: viridis. A strain component: blue (< 0,
@@ -229,7 +240,7 @@ def colour_scale(values: np.ndarray, name: str):
     plasma, whose whole range then shows the regional differences."""
     from matplotlib.colors import Normalize, TwoSlopeNorm
 
-    sample = np.asarray(values)[::max(1, np.size(values) // 1_000_000)]  # percentiles of about 1e6 values
+    sample = np.asarray(values)[::max(1, np.size(values) // SAMPLED_VOXELS)]  # percentiles of about 1e6 values
     lo, hi = (float(v) for v in np.percentile(sample, [2, 98])) if sample.size else (0.0, 0.0)
     if hi <= lo:
         lo, hi = lo - 0.01, hi + 0.01
@@ -400,7 +411,7 @@ def _draw_maps(fig, layout: _Layout, views: list[View], result, backgrounds: lis
         left = _LEFT + column * (layout.panel_width_in + _GAP)
         fig.text((left + layout.panel_width_in / 2) / W, (top + 0.1) / H, title, ha="center", va="bottom",
                  fontsize=15, fontweight="bold")
-        cmap, norm = colour_scale(result.grid_strain.inside_values(name), name)
+        cmap, norm = colour_scale(sampled_values(result.grid_strain, name), name)
         y = top
         for view, background, lung, values, height in zip(views, backgrounds, lungs, maps, layout.map_heights_in):
             y -= _PANEL_TITLE + height
@@ -421,7 +432,7 @@ def _histograms(axes, result) -> None:
     """Strain components, J and surface distance: share (%) of the lung voxels / boundary nodes."""
     strain = result.grid_strain
     components = ("xx", "yy", "zz", "xy", "xz", "yz")
-    values = {name: strain.inside_values(name) for name in components}
+    values = {name: sampled_values(strain, name) for name in components}
     pooled = np.concatenate([v[::max(1, v.size // 200_000)] for v in values.values()])
     lo, hi = np.percentile(pooled, [0.5, 99.5]) if pooled.size else (-0.1, 0.1)
     for name in components:
@@ -432,12 +443,13 @@ def _histograms(axes, result) -> None:
     axes[0].set_ylabel("share of lung voxels (%)")
     axes[0].legend(fontsize=10, loc="best")
 
-    J = strain.inside_values("J")
+    J = sampled_values(strain, "J")
     lo, hi = np.percentile(J[::max(1, J.size // 1_000_000)], [0.5, 99.5]) if J.size else (0.5, 1.5)
     counts, edges = np.histogram(J, bins=80, range=(lo, hi))
     axes[1].stairs(100.0 * counts / max(J.size, 1), edges, fill=True, color="tab:green", alpha=0.8)
     masks = result.summary.get("masks", {})
-    axes[1].axvline(float(J.mean()) if J.size else 1.0, color="black", lw=1.2, label=f"mean J {J.mean():.3f}")
+    mean_J = result.summary.get("strain", {}).get("J", {}).get("mean", float(J.mean()) if J.size else 1.0)
+    axes[1].axvline(mean_J, color="black", lw=1.2, label=f"mean J {mean_J:.3f}")  # over every lung voxel
     if "volume_ratio" in masks:
         axes[1].axvline(masks["volume_ratio"], color="tab:red", lw=1.2, ls="--",
                         label=f"EI / EE mask volume {masks['volume_ratio']:.3f}")

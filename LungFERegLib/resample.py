@@ -191,9 +191,10 @@ class GriddedCellFields(Mapping):
         self.shape, self.flat, self.tet_of_voxel, self.dtype = tuple(shape), flat, tet_of_voxel, dtype
         self._fields = {name: np.asarray(values) for name, values in fields.items()}
 
-    def inside_values(self, name: str) -> np.ndarray:
-        """(v,) or (v, c) values of field ``name`` at the inside voxels (flat order)."""
-        return self._values_at(name, slice(None))
+    def inside_values(self, name: str, step: int = 1) -> np.ndarray:
+        """(v,) or (v, c) values of field ``name`` at the inside voxels (flat order); with ``step``
+        only at every step-th of them (a systematic sample, for statistics that need no more)."""
+        return self._values_at(name, slice(None, None, step))
 
     def _values_at(self, name: str, rows: np.ndarray | slice) -> np.ndarray:
         """Field ``name`` at the inside voxels ``rows`` (indices into ``flat``, or a slice of it):
@@ -302,6 +303,7 @@ def mesh_to_grid(
     cell_dtype: type = np.float64,
     point_dtype: type = np.float64,
     recover_cell_fields: bool = False,
+    located: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray], GriddedCellFields]:
     """Resample mesh fields onto the voxel centres of a grid (mesh points and vector fields in LPS
     mm, like the geometry; arrays returned in (k, j, i[, c]) order).
@@ -311,7 +313,8 @@ def mesh_to_grid(
     cell_fields: name -> (m,) or (m, c) per-tet values (e.g. strain), the containing tet's value;
     with ``recover_cell_fields``, their ``nodal_average`` interpolated linearly instead (smooth).
     progress: optional progress(fraction, message) callback. cell_dtype / point_dtype: dtypes of
-    the gridded fields (float32 halves their memory).
+    the gridded fields (float32 halves their memory). located: ``locate_inside(mesh, geometry)``
+    when the caller already has it (it is most of this function's time).
     Returns (inside (k, j, i) bool, point fields name -> (k, j, i[, c]) arrays, cell fields as a
     ``GriddedCellFields`` (or ``GriddedNodeFields``) mapping name -> (k, j, i[, c]), each volume
     built when looked up); every gridded value is 0 outside the mesh.
@@ -327,7 +330,7 @@ def mesh_to_grid(
         if np.shape(values)[0] != mesh.n_tets:
             raise InputError(f"cell field {name!r} has {np.shape(values)[0]} rows for {mesh.n_tets} tets")
     report(0.0, "resampling: locating voxel centres in the mesh")
-    flat, tid, weights = locate_inside(mesh, geometry)
+    flat, tid, weights = locate_inside(mesh, geometry) if located is None else located
     report(0.7, "resampling: interpolating fields")
     shape = tuple(geometry.array_shape)
     inside = np.zeros(shape, dtype=bool)

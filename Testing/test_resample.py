@@ -129,6 +129,28 @@ def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume(recover, 
             nonempty += bool(planes["id"].any())
     assert 3 <= nonempty < 9  # the middle planes cut the box, some edge planes miss it
 
+
+@pytest.mark.parametrize("recover", [False, True])
+def test_located_voxels_given_once_give_the_same_volumes_and_a_step_samples_the_inside(recover):
+    """mesh_to_grid with ``located`` (the pipeline locates the CT voxels once, for the image step
+    and the outputs) gives the volumes it finds itself; ``inside_values(name, step)`` is every
+    step-th inside voxel's value of the full lookup (the report's sample)."""
+    from LungFERegLib import resample
+
+    mesh = box_mesh(BOX_LO, BOX_HI, (5, 4, 3))
+    geometry = centred_grid(GRIDS["oblique"], size=(24, 20, 16), spacing=(0.9, 1.1, 1.3))
+    u = mesh.points @ np.array([[0.1, 0.0, 0.2], [0.0, -0.1, 0.0], [0.3, 0.0, 0.05]]).T
+    cell = {"id": np.arange(mesh.n_tets, dtype=float) + 1}
+    own = mesh_to_grid(mesh, geometry, {"u": u}, cell, recover_cell_fields=recover)
+    given = mesh_to_grid(mesh, geometry, {"u": u}, cell, recover_cell_fields=recover,
+                         located=resample.locate_inside(mesh, geometry))
+    np.testing.assert_array_equal(own[0], given[0])
+    np.testing.assert_array_equal(own[1]["u"], given[1]["u"])
+    np.testing.assert_array_equal(own[2]["id"], given[2]["id"])
+    every = given[2].inside_values("id")
+    assert every.size == own[0].sum() > 20
+    np.testing.assert_array_equal(given[2].inside_values("id", step=7), every[::7])
+
 def quadratic_displacement(points: np.ndarray) -> np.ndarray:
     """A smooth displacement (n, 3) mm with a linearly varying strain, at LPS points (n, 3)."""
     x, y, z = points.T

@@ -210,7 +210,8 @@ def boundary_margin(images: ImagePair, options: ImageOptions) -> float:
 def _lung_voxels(mesh: TetMesh, images: ImagePair, options: ImageOptions) -> _LungVoxels:
     """The EE CT voxels inside the mesh deeper than the boundary margin in the EE lung mask, a
     fixed-seed random sample of ``max_voxels`` of them when there are more."""
-    flat, tet_of_voxel, weights = locate_inside(mesh, images.ee_geometry)
+    located = images.ee_voxels_in_mesh
+    flat, tet_of_voxel, weights = locate_inside(mesh, images.ee_geometry) if located is None else located
     depth = _lung_depth(images.ee_lung, images.ee_lung_geometry, flat, images.ee_geometry)
     keep = depth > boundary_margin(images, options)
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]

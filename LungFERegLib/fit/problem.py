@@ -163,7 +163,10 @@ def inverted_elements(mesh: TetMesh, displacement: np.ndarray) -> int:
 class ImagePair:
     """The CT images of the image step. ee_ct (k, j, i) HU on ee_geometry (the reference grid of
     the outputs), ei_ct (k, j, i) HU on ei_geometry; ee_lung: the cleaned EE lung mask (k, j, i)
-    on ee_lung_geometry (the grid the masks were meshed on), which picks the voxels of the image term."""
+    on ee_lung_geometry (the grid the masks were meshed on), which picks the voxels of the image term.
+    ee_voxels_in_mesh: ``resample.locate_inside`` of the problem's mesh on ee_geometry (flat voxel
+    indices, tets, barycentric weights) when the caller has it (the pipeline locates the voxels
+    once for the image step and the output volumes); None: the image step locates them."""
 
     ee_ct: np.ndarray
     ee_geometry: ImageGeometry
@@ -171,6 +174,7 @@ class ImagePair:
     ei_geometry: ImageGeometry
     ee_lung: np.ndarray
     ee_lung_geometry: ImageGeometry
+    ee_voxels_in_mesh: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
