@@ -38,7 +38,8 @@ RUN_EPILOG = """choosing a fit:
   masks only, the closest surface (needs pip install gmsh; minutes):
     --mesher gmsh --surface-mesh-size 2.3 --fine hyperelastic --hyperelastic-far-power 4
   airways not at the same place in both scans (pre-aligned per phase, a patient who moved):
-    add --hilum translate, or --hilum deform with --fine hyperelastic
+    nothing with both CTs or the masks-only default (they release the hilum); with the other
+    masks-only steps add --hilum translate, or --hilum deform with --fine hyperelastic
   From masks alone the surface is matched; how the tissue slides along it is the model's estimate."""
 
 

@@ -180,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="EE CT or any reference image: the outputs use its grid (default: EE mask grid)")
     p.add_argument("--ct-ei", type=Path, default=None, help="EI CT (HU), needed by --fine image")
     p.add_argument("--fixed", type=Path, default=None,
-                   help="mask of the airway/hilum region held fixed (default: automatic hilum per lung)")
+                   help="mask of the airway/hilum region, held, shifted or released as --hilum says "
+                        "(default: automatic hilum per lung)")
     p.add_argument("--diaphragm", type=Path, default=None, help="mask marking the diaphragm contact (override)")
     p.add_argument("--ee-label", type=int, default=None, help="label value of the lung in --ee (default: all non-zero)")
     p.add_argument("--ei-label", type=int, default=None, help="label value of the lung in --ei (default: all non-zero)")

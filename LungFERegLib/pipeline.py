@@ -88,11 +88,10 @@ HILUM_MODES = ("auto", "fixed", "translate", "deform")
 HILUM_RELEASING_STEPS = (*HYPERELASTIC_STEPS, "image")
 #: "auto"'s hilum per fine step, "fixed" for the others. The image step releases it: the CTs show
 #: where it went and how it stretched (on the four real-CT maps, where the airways move and stretch
-#: with the tissue, r(e_zz) 0.980 / 0.919 / 0.966 / 0.975 translated -> 0.991 / 0.931 / 0.980 / 0.986
+#: with the tissue, r(e_zz) 0.980 / 0.919 / 0.966 / 0.975 translated -> 0.991 / 0.930 / 0.980 / 0.986
 #: released, displacement 0.135 / 0.122 / 0.208 / 0.119 -> 0.110 / 0.102 / 0.184 / 0.105 mm; on
 #: the five phantoms, whose hilum is still, r(e_zz) 0.990 -> 0.989 and RMS(J) 0.041 -> 0.043 on the
-#: mean). distance-hyperelastic
-#: deforms it: on the real masks the hilum moved (COPD 1-3 TRE 8.52 / 12.46 / 3.77 mm deformed, 10.95 /
+#: mean). distance-hyperelastic deforms it: on the real masks the hilum moved (COPD 1-3 TRE 8.52 / 12.46 / 3.77 mm deformed, 10.95 /
 #: 13.47 / 4.19 held, on the lattice), though on the phantoms, whose hilum is still, holding it is
 #: closer (r(e_zz) 0.89 against 0.74). The other masks-only steps hold it: masks alone cannot tell
 #: a moved hilum from a deformation, and their measurements were made so.
@@ -660,8 +659,8 @@ def register(
         located = None
     elif ee_ct is None or ei_ct is None:
         images, located = None, None
-    else:  # the CT voxels in the mesh, located once for the image step and the output volumes
-        located = resample.locate_inside(mesh, reference_geometry)
+    else:  # the image step's CT voxels in the mesh, located once for it and the output volumes
+        located = resample.locate_inside(mesh, reference_geometry) if options.fine == "image" else None
         images = ImagePair(ee_ct, reference_geometry, ei_ct, ei_ct_geometry or ei_geometry, lungs.ee_mask,
                            lungs.ee_geometry, ee_voxels_in_mesh=located)
     problem = build_problem(mesh, boundary, target_surface(ei_points, ei_triangles, view=fit_ei_view), element_E,
@@ -682,7 +681,7 @@ def register(
                       stages.sub)
     stages.start("fine_fit")
     fine = _fine_step(problem, coarse, options, stages.sub)
-    problem = replace(problem, images=None)  # not read again: free the located voxels before the outputs
+    problem, images = replace(problem, images=None), None  # not read again; `located` goes after the resampling
     stages.start("strain")
     u = fine.displacement
     gradient, element_strain, n_inverted = _strain(mesh, u, options)
@@ -698,9 +697,10 @@ def register(
                                      characteristic_length_mm=lungs.height_mm, pred_kept=node_real, true_kept=ei_real)
     node_distance = errors.pop("per_node_mm")
     stages.start("resampling")
-    inside, grid_u, grid_strain = _resampled(mesh, u, element_strain, element_stress, reference_geometry,
-                                             options.strain_volumes, located)
-    del located, images  # mesh_to_grid keeps what it needs of the location
+    inside, point_grid, grid_strain = _gridded(mesh, u, element_strain, element_stress, reference_geometry,
+                                               options.strain_volumes, located)
+    del located  # the gridded fields keep what they need of it
+    grid_u = _filled_displacement(point_grid, inside, reference_geometry)
     mask_errors = moved_mask_surface_error(lungs.ee_mask, lungs.ee_geometry, grid_u, reference_geometry, ei_points,
                                            ei_triangles, ee_view, ei_view, lungs.height_mm, ei_surface_size)
     stages.start("frames")
@@ -772,8 +772,8 @@ def _resolved_options(options: RegistrationOptions, ee_ct, ei_ct, stiffness_labe
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
     if options.hilum == "deform" and options.fine not in HILUM_RELEASING_STEPS:
         raise InputError(f"--hilum deform lets the hilum follow the surface in the hyperelastic step or the CTs in "
-                         f"the image step, but the fine step is '{options.fine}': use --fine hyperelastic or "
-                         "--fine image, or --hilum translate")
+                         f"the image step, but the fine step is '{options.fine}': use --fine hyperelastic, "
+                         "--fine distance-hyperelastic or (with both CTs) --fine image, or --hilum translate")
     if options.hyperelastic_iterations is not None and options.fine not in HYPERELASTIC_STEPS:
         raise InputError(f"--hyperelastic-iterations sets the hyperelastic step's iterations, but the fine step is "
                          f"'{options.fine}'; drop it or use --fine hyperelastic")
@@ -951,12 +951,12 @@ def moved_mask_surface_error(ee_mask: np.ndarray, ee_geometry: ImageGeometry, gr
     return errors
 
 
-def _resampled(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stress: dict,
-               reference_geometry: ImageGeometry, strain_volumes: str = "nodal", located: tuple | None = None):
-    """Resampling stage: (voxels inside the mesh (k, j, i) bool, the displacement (k, j, i, 3)
-    float32 LPS mm on the reference grid, the strain and ``GRID_STRESS`` volumes built when used,
-    as ``strain_volumes`` (one of ``STRAIN_VOLUMES``) says). located: the grid's voxels in the
-    mesh (``resample.locate_inside``) when already found."""
+def _gridded(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stress: dict,
+             reference_geometry: ImageGeometry, strain_volumes: str = "nodal", located: tuple | None = None):
+    """Resampling stage, on the mesh: (voxels inside the mesh (k, j, i) bool, {"displacement":
+    (k, j, i, 3) float32 LPS mm, 0 outside the mesh} on the reference grid, the strain and
+    ``GRID_STRESS`` volumes built when used, as ``strain_volumes`` (one of ``STRAIN_VOLUMES``)
+    says). located: the grid's voxels in the mesh (``resample.locate_inside``) when already found."""
     # float32 on the grid (what the files hold): a clinical CT grid has ~10^8 voxels; the strain
     # volumes stay compact (resample.GriddedCellFields) and are built one at a time when used
     inside, point_grid, grid_strain = resample.mesh_to_grid(
@@ -966,11 +966,16 @@ def _resampled(mesh: TetMesh, u: np.ndarray, element_strain: dict, element_stres
     if not inside.any():
         raise InputError("the reference grid does not overlap the EE lung: give a --ct image that covers "
                          "the EE mask")
-    # outside the mesh: the nearest inside value within 10 mm of the lung's box, edge values beyond
-    # (a CT field of view is mostly not lung; the exact transform there would cost seconds and GB)
-    grid_u = resample.fill_outside_nearest(point_grid.pop("displacement"), inside, reference_geometry,
-                                           box_margin=int(np.ceil(FILL_MARGIN_MM / min(reference_geometry.spacing))))
-    return inside, grid_u, grid_strain
+    return inside, point_grid, grid_strain
+
+
+def _filled_displacement(point_grid: dict, inside: np.ndarray, reference_geometry: ImageGeometry) -> np.ndarray:
+    """Resampling stage, beyond the mesh: the gridded displacement (k, j, i, 3) float32 LPS mm with
+    every outside voxel given the nearest inside value within ``FILL_MARGIN_MM`` of the lung's box
+    and edge values beyond (a CT field of view is mostly not lung; the exact transform there would
+    cost seconds and GB)."""
+    return resample.fill_outside_nearest(point_grid.pop("displacement"), inside, reference_geometry,
+                                         box_margin=int(np.ceil(FILL_MARGIN_MM / min(reference_geometry.spacing))))
 
 
 def _summary(options: RegistrationOptions, lungs: _Lungs, meshed: _Meshed, problem: FitProblem,

@@ -8,7 +8,7 @@ code   name          meaning
 0      free          no load, no support (reserved: no rule assigns it)
 1      fixed         airways / hilum: displacement held at zero; with ``hilum``
                      translate at its lung's fitted rigid shift, and deform
-                     releases it in the hyperelastic step
+                     releases it in the hyperelastic and image steps
 2      diaphragm     base of the lung, pulled caudally by the diaphragm
 3      rib_cage      lateral, anterior, posterior and apical pleura
 4      mediastinal   medial surface facing the heart and the other lung

@@ -233,8 +233,8 @@ def sampled_values(grid_strain, name: str) -> np.ndarray:
 
 
 def colour_scale(values: np.ndarray, name: str):
-    """(colour map name, matplotlib ``Normalize``) of a map from the values (v,) of all lung
-    voxels, from their 2nd to their 98th percentile. J: viridis. A strain component: blue (< 0,
+    """(colour map name, matplotlib ``Normalize``) of a map from the values (v,) of the lung
+    voxels (all, or a systematic sample: ``sampled_values``), from their 2nd to their 98th percentile. J: viridis. A strain component: blue (< 0,
     shortening) to white (0) to red (> 0, stretch) when the range holds 0, centred on it
     (``TwoSlopeNorm``); else, as during inspiration when every voxel stretches, the sequential
     plasma, whose whole range then shows the regional differences."""

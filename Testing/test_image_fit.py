@@ -332,7 +332,7 @@ def test_the_image_step_fits_a_moved_hilum(affine_case, image_run):
 def test_a_released_hilum_follows_the_cts_where_a_translation_cannot(affine_case):
     """--hilum deform with the image step: no node is held, so the hilum region stretches with the
     lung. The map x = A X about the lung's centre moves a 6 mm hilum ball on the medial surface by
-    (A - I) X, a shift of about 0.8 mm plus a stretch of up to 0.6 mm across the ball, which one
+    (A - I) X, a shift of about 0.8 mm plus a stretch of up to 0.9 mm about it across the ball, which one
     translation per lung cannot follow; the released hilum does, the interior gets closer too, and
     the summary says how far the hilum moved."""
     geometry, ee_mask, _, _, ee_ct, _ = affine_case
@@ -353,7 +353,7 @@ def test_a_released_hilum_follows_the_cts_where_a_translation_cannot(affine_case
         return float(np.sqrt(np.mean(np.sum((result.displacement[nodes] - expected) ** 2, axis=1))))
 
     info = released.summary["loads"]["fine_info"]
-    assert released.summary["options"]["hilum"] == "deform" and info["hilum_released"]
+    assert info["hilum_released"]
     assert "hilum_translation_mm" not in info and not translated.summary["loads"]["fine_info"]["hilum_released"]
     assert 0.0 < info["hilum_motion_mm"]["mean"] <= info["hilum_motion_mm"]["max"]
     errors = {name: hilum_error(result) for name, result in runs.items()}
@@ -364,6 +364,30 @@ def test_a_released_hilum_follows_the_cts_where_a_translation_cannot(affine_case
                 for name, result in runs.items()}
     assert interior["deform"] < 0.6 * interior["translate"], interior  # 0.03 against 0.15 mm
     assert released.summary["mesh"]["inverted_elements"] == 0
+
+
+def test_the_pipeline_locates_the_ct_voxels_once_and_reports_the_released_hilums_shift(affine_case, image_run,
+                                                                                     monkeypatch):
+    """With both CTs the voxels in the mesh are located once, for the image step and the output
+    volumes (the same fit as ``image_run``, which located them so); the released hilum's shift
+    in the summary is its nodes' mean displacement."""
+    from LungFERegLib import resample
+
+    calls = []
+    real = resample.locate_inside
+
+    def counted(mesh, geometry):
+        calls.append(geometry)
+        return real(mesh, geometry)
+
+    monkeypatch.setattr(resample, "locate_inside", counted)
+    monkeypatch.setattr(fit.image, "locate_inside", counted)
+    again = _register(affine_case, "image")
+    assert len(calls) == 1
+    np.testing.assert_allclose(again.grid_displacement, image_run.grid_displacement, atol=1e-9)  # threaded sums
+    (lung, shift), = again.summary["loads"]["hilum_shift_mm"].items()
+    hilum = np.unique(again.facets[again.facet_regions == regions.FIXED])
+    np.testing.assert_allclose(shift, again.displacement[hilum].mean(axis=0), rtol=1e-9)
 
 
 def test_ct_grids_larger_than_the_lung_give_the_same_fit(affine_case, image_run):

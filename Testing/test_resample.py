@@ -131,10 +131,12 @@ def test_a_plane_of_the_compact_fields_equals_that_plane_of_the_volume(recover, 
 
 
 @pytest.mark.parametrize("recover", [False, True])
-def test_located_voxels_given_once_give_the_same_volumes_and_a_step_samples_the_inside(recover):
+def test_located_voxels_given_once_are_the_ones_used_and_a_step_samples_the_inside(recover):
     """mesh_to_grid with ``located`` (the pipeline locates the CT voxels once, for the image step
-    and the outputs) gives the volumes it finds itself; ``inside_values(name, step)`` is every
-    step-th inside voxel's value of the full lookup (the report's sample)."""
+    and the outputs) uses those voxels and does not look again: given every other inside voxel,
+    its inside mask is that half and its values there are those of its own lookup.
+    ``inside_values(name, step)`` is every step-th inside voxel's value of the full lookup (the
+    report's sample)."""
     from LungFERegLib import resample
 
     mesh = box_mesh(BOX_LO, BOX_HI, (5, 4, 3))
@@ -142,14 +144,18 @@ def test_located_voxels_given_once_give_the_same_volumes_and_a_step_samples_the_
     u = mesh.points @ np.array([[0.1, 0.0, 0.2], [0.0, -0.1, 0.0], [0.3, 0.0, 0.05]]).T
     cell = {"id": np.arange(mesh.n_tets, dtype=float) + 1}
     own = mesh_to_grid(mesh, geometry, {"u": u}, cell, recover_cell_fields=recover)
-    given = mesh_to_grid(mesh, geometry, {"u": u}, cell, recover_cell_fields=recover,
-                         located=resample.locate_inside(mesh, geometry))
-    np.testing.assert_array_equal(own[0], given[0])
-    np.testing.assert_array_equal(own[1]["u"], given[1]["u"])
-    np.testing.assert_array_equal(own[2]["id"], given[2]["id"])
-    every = given[2].inside_values("id")
-    assert every.size == own[0].sum() > 20
-    np.testing.assert_array_equal(given[2].inside_values("id", step=7), every[::7])
+    flat, tet, weights = resample.locate_inside(mesh, geometry)
+    assert flat.size == own[0].sum() > 20
+    half = (flat[::2], tet[::2], weights[::2])
+    given = mesh_to_grid(mesh, geometry, {"u": u}, cell, recover_cell_fields=recover, located=half)
+    expected_inside = np.zeros(own[0].size, dtype=bool)
+    expected_inside[flat[::2]] = True
+    np.testing.assert_array_equal(given[0].ravel(), expected_inside)
+    np.testing.assert_array_equal(given[1]["u"][given[0]], own[1]["u"][given[0]])
+    np.testing.assert_array_equal(given[2]["id"][given[0]], own[2]["id"][given[0]])
+    every = own[2].inside_values("id")
+    np.testing.assert_array_equal(own[2].inside_values("id", step=7), every[::7])
+
 
 def quadratic_displacement(points: np.ndarray) -> np.ndarray:
     """A smooth displacement (n, 3) mm with a linearly varying strain, at LPS points (n, 3)."""

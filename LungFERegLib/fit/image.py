@@ -27,7 +27,9 @@ noise no more than it penalises the smooth strain the lung really undergoes, the
 Gauss–Newton on u: each iteration linearises I_EI at the current positions (image gradient in world
 LPS axes), keeps J_v and the surface correspondences fixed, and solves one sparse SPD system
 (G'G + alpha K + gamma P + beta S) du = -g with the hilum nodes fixed (or, ``hilum_translation``,
-moved by a translation per lung fitted with du: ``_Bordered``), by the same solvers as the
+moved by a translation per lung fitted with du: ``_Bordered``; or, ``release_hilum``, the pipeline's
+default, no node held: then only G'G and the surface springs S pin the rigid motions that K and P
+leave free, which a CT's vessels and airways do), by the same solvers as the
 mechanics: one factor per smoothing level (PARDISO's Cholesky, or a float32 SuperLU factor refined
 in float64), reused by the later iterations of that level, which only rebuild the right-hand side;
 successive nodal levels keep the matrix's sparsity, so PARDISO analyses it once.
@@ -155,8 +157,9 @@ class ImageOptions:
     release_hilum: no node is held: the hilum nodes move with the CTs like the rest of the lung
     (the image and surface terms fix the rigid motions the elastic and smoothness terms leave
     free); reported as ``hilum_motion_mm`` (mean, max of how far they left the previous fit's
-    position). ``--hilum deform``. It wins over the translation wherever the lung turns or stretches
-    about its hilum (README, *A real clinical CT*).
+    position) and ``hilum_shift_mm`` (each lung's mean hilum displacement). ``--hilum deform``.
+    It wins over the translation wherever the lung turns or stretches about its hilum (README,
+    *A real clinical CT*). With both set, release_hilum wins.
     mass_preserving: the EI intensity scales by 1 / J (CT densities); False for images that are no
     densities (the distance step's signed distances), which are compared as they are."""
 
@@ -212,6 +215,8 @@ def _lung_voxels(mesh: TetMesh, images: ImagePair, options: ImageOptions) -> _Lu
     fixed-seed random sample of ``max_voxels`` of them when there are more."""
     located = images.ee_voxels_in_mesh
     flat, tet_of_voxel, weights = locate_inside(mesh, images.ee_geometry) if located is None else located
+    if flat.size and (tet_of_voxel.max() >= mesh.n_tets or flat.max() >= np.prod(images.ee_geometry.array_shape)):
+        raise ValueError("ImagePair.ee_voxels_in_mesh was located on another mesh or grid than this problem's")
     depth = _lung_depth(images.ee_lung, images.ee_lung_geometry, flat, images.ee_geometry)
     keep = depth > boundary_margin(images, options)
     flat, tet_of_voxel, weights = flat[keep], tet_of_voxel[keep], weights[keep]
@@ -324,6 +329,14 @@ def hilum_translations(mesh: TetMesh, fixed_nodes: np.ndarray) -> tuple[sp.csr_m
     rows = (3 * fixed[:, None] + np.arange(3)).ravel()
     columns = (3 * column[:, None] + np.arange(3)).ravel()
     return sp.csr_matrix((np.ones(rows.size), (rows, columns)), shape=(3 * mesh.n_nodes, 3 * len(labels))), labels
+
+
+def hilum_mean_displacements(mesh: TetMesh, fixed_nodes: np.ndarray, u: np.ndarray) -> dict[str, list[float]]:
+    """{"lung<label>": [x, y, z]}: the mean displacement (LPS mm) of each lung's hilum (fixed)
+    nodes under u (n, 3), labels as ``hilum_translations``: a released hilum's shift."""
+    fixed = np.asarray(fixed_nodes, dtype=np.intp)
+    lung = node_components(mesh.n_nodes, mesh.tets)[1][fixed]
+    return {f"lung{label}": u[fixed[lung == label]].mean(axis=0).tolist() for label in np.unique(lung)}
 
 
 @dataclass(frozen=True)
@@ -512,10 +525,11 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
             "ei_offset_HU": offset if options.fit_offset else None,
             "ei_offset_suggested_HU": offset + mismatch.best_shift(state), "start_scale": start_scale,
             "start_radius_mm": start_radius, "hilum_released": bool(options.release_hilum)}
-    if options.release_hilum:  # how far the released hilum left its previous position
+    if options.release_hilum:  # how far the released hilum left its previous position, and where it went
         hilum = problem.regions.fixed_nodes
         moved = np.linalg.norm(u[hilum] - previous.displacement[hilum], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
+        info["hilum_shift_mm"] = hilum_mean_displacements(mesh, hilum, u)
     if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
         moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
         info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
