@@ -234,14 +234,15 @@ def sampled_values(grid_strain, name: str) -> np.ndarray:
 
 def colour_scale(values: np.ndarray, name: str):
     """(colour map name, matplotlib ``Normalize``) of a map from the values (v,) of the lung
-    voxels (all, or a systematic sample: ``sampled_values``), from their 2nd to their 98th percentile. J: viridis. A strain component: blue (< 0,
-    shortening) to white (0) to red (> 0, stretch) when the range holds 0, centred on it
+    voxels (all, or a systematic sample: ``sampled_values``), from their 2nd to their 98th
+    percentile. J: viridis. A strain component: blue (< 0, shortening) to white (0) to red
+    (> 0, stretch) when the range holds 0, centred on it
     (``TwoSlopeNorm``); else, as during inspiration when every voxel stretches, the sequential
     plasma, whose whole range then shows the regional differences."""
     from matplotlib.colors import Normalize, TwoSlopeNorm
 
-    sample = np.asarray(values)[::max(1, np.size(values) // SAMPLED_VOXELS)]  # percentiles of about 1e6 values
-    lo, hi = (float(v) for v in np.percentile(sample, [2, 98])) if sample.size else (0.0, 0.0)
+    values = np.asarray(values)
+    lo, hi = (float(v) for v in np.percentile(values, [2, 98])) if values.size else (0.0, 0.0)
     if hi <= lo:
         lo, hi = lo - 0.01, hi + 0.01
     if name == "J":
@@ -444,7 +445,7 @@ def _histograms(axes, result) -> None:
     axes[0].legend(fontsize=10, loc="best")
 
     J = sampled_values(strain, "J")
-    lo, hi = np.percentile(J[::max(1, J.size // 1_000_000)], [0.5, 99.5]) if J.size else (0.5, 1.5)
+    lo, hi = np.percentile(J, [0.5, 99.5]) if J.size else (0.5, 1.5)
     counts, edges = np.histogram(J, bins=80, range=(lo, hi))
     axes[1].stairs(100.0 * counts / max(J.size, 1), edges, fill=True, color="tab:green", alpha=0.8)
     masks = result.summary.get("masks", {})

@@ -331,12 +331,11 @@ def hilum_translations(mesh: TetMesh, fixed_nodes: np.ndarray) -> tuple[sp.csr_m
     return sp.csr_matrix((np.ones(rows.size), (rows, columns)), shape=(3 * mesh.n_nodes, 3 * len(labels))), labels
 
 
-def hilum_mean_displacements(mesh: TetMesh, fixed_nodes: np.ndarray, u: np.ndarray) -> dict[str, list[float]]:
-    """{"lung<label>": [x, y, z]}: the mean displacement (LPS mm) of each lung's hilum (fixed)
-    nodes under u (n, 3), labels as ``hilum_translations``: a released hilum's shift."""
-    fixed = np.asarray(fixed_nodes, dtype=np.intp)
-    lung = node_components(mesh.n_nodes, mesh.tets)[1][fixed]
-    return {f"lung{label}": u[fixed[lung == label]].mean(axis=0).tolist() for label in np.unique(lung)}
+def hilum_means(translations: sp.csr_matrix, lungs: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+    """{"lung<label>": (3,)}: the mean of u (n, 3) LPS mm over each lung's hilum nodes, from the
+    ``hilum_translations`` T (3n, 3L) and labels (L,) of those nodes."""
+    means = (translations.T @ u.ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
+    return {f"lung{label}": mean for label, mean in zip(lungs, means)}
 
 
 @dataclass(frozen=True)
@@ -399,8 +398,8 @@ class _Bordered:
 
 def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, problem: FitProblem,
                         u: np.ndarray, offset: float, count: int, basis, controls, nodal_solver,
-                        fit_offset: bool, report, translations: sp.csr_matrix | None = None,
-                        fixed_nodes: np.ndarray | None = None) -> tuple:
+                        fit_offset: bool, report, translations: sp.csr_matrix | None,
+                        fixed_nodes: np.ndarray) -> tuple:
     """``count`` modified Gauss-Newton iterations of one level from u (n, 3) mm and the EI CT's
     HU offset: the matrix (and the border of the offset and hilum translations T (3n, 3L), if
     fitted: ``_Bordered``) frozen at the first iteration, a backtracking line search that lowers
@@ -408,7 +407,7 @@ def _gauss_newton_level(mismatch: ImageMismatch, regularisers: _Regularisers, pr
     offset, the last accepted ImageState, nodal solver)."""
     mesh, surf, target = problem.mesh, problem.surface, problem.target
     tree = target.tree
-    fixed_dofs = node_dofs(problem.regions.fixed_nodes if fixed_nodes is None else fixed_nodes)
+    fixed_dofs = node_dofs(fixed_nodes)
     state = mismatch.state(u, offset)
     border = None
     for iteration in range(count):
@@ -529,12 +528,12 @@ def fine_image(problem: FitProblem, previous: FitResult, options: ImageOptions =
         hilum = problem.regions.fixed_nodes
         moved = np.linalg.norm(u[hilum] - previous.displacement[hilum], axis=1)
         info["hilum_motion_mm"] = {"mean": float(moved.mean()), "max": float(moved.max())}
-        info["hilum_shift_mm"] = hilum_mean_displacements(mesh, hilum, u)
+        means = hilum_means(*hilum_translations(mesh, hilum), u)
+        info["hilum_shift_mm"] = {lung: mean.tolist() for lung, mean in means.items()}
     if translations is not None:  # each lung's hilum translation (LPS mm): this step's, and with the previous fit's
-        moved = (translations.T @ (u - previous.displacement).ravel() / translations.sum(axis=0).A1).reshape(-1, 3)
-        info["hilum_translation_mm"] = {f"lung{label}": t.tolist() for label, t in zip(lungs, moved)}
-        info["hilum_shift_mm"] = added_shifts(previous.info.get("hilum_shift_mm"),
-                                              {f"lung{label}": t for label, t in zip(lungs, moved)})
+        moved = hilum_means(translations, lungs, u - previous.displacement)
+        info["hilum_translation_mm"] = {lung: t.tolist() for lung, t in moved.items()}
+        info["hilum_shift_mm"] = added_shifts(previous.info.get("hilum_shift_mm"), moved)
     if options.mass_preserving:  # an offset between signed distances is no calibration
         warn_about_calibration(info["ei_offset_suggested_HU"], options.fit_offset)
     return FitResult(u, {}, total, surface_plane_rms(u, surf, target, tree), history, info)
